@@ -1,0 +1,41 @@
+"""The ``ppod`` command. Each subcommand lives in its own module and parses its own arguments."""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+# subcommand -> (module:function, one-line help). Imports are lazy so `ppod --help` is instant.
+COMMANDS: dict[str, tuple[str, str]] = {
+    "train": ("ppod_ros.trainer:main", "train in one process (no ROS) from a config file"),
+    "launch": ("ppod_ros.launch:main", "start the whole ROS 2 stack for a config file"),
+    "topic": ("ppod_ros.topic_tools:topic_main", "list | info | echo | hz, like `ros2 topic`"),
+    "node": ("ppod_ros.topic_tools:node_main", "list running nodes, like `ros2 node list`"),
+    "demos": ("ppod_ros.demos:main", "make, inspect and check demonstration bags"),
+    "arena": ("ppod_ros.envs.arena_tools:main", "render arena overviews, demo strips, trajectories"),
+}
+
+
+def _usage() -> str:
+    width = max(len(c) for c in COMMANDS)
+    rows = "\n".join(f"  {c:<{width}}  {h}" for c, (_, h) in COMMANDS.items())
+    return f"usage: ppod <command> [args...]\n\ncommands:\n{rows}\n\n`ppod <command> --help` for details."
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    cmd, rest = argv[0], argv[1:]
+    if cmd not in COMMANDS:
+        print(f"ppod: unknown command '{cmd}'\n\n{_usage()}", file=sys.stderr)
+        return 2
+    target, _ = COMMANDS[cmd]
+    mod_name, func_name = target.split(":")
+    func = getattr(importlib.import_module(mod_name), func_name)
+    return int(func(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
