@@ -31,7 +31,7 @@ DEFAULTS: dict[str, Any] = {
     "total_frames": 1_000_000,
     "run_dir": "runs/default",
     "demo_dir": "",  # folder of demonstration bags loaded into D_R
-    "torch_threads": 0,  # 0: leave torch's default
+    "torch_threads": 0,  # 0: auto (1 for vector observations, torch default for images)
     "ppo": {
         "num_steps": 2048,
         "num_minibatches": 32,
@@ -62,9 +62,13 @@ DEFAULTS: dict[str, Any] = {
         "dv_capacity": 50,  # |D_V|_0
         "dr_capacity": 51,  # |D_R|_0
         "alpha": 10.0,
+        # nonneg: P(i) = p_i^alpha / sum p_k^alpha, shifting all p by -min(p) only if some p < 0
+        # (paper: "shift ... so as to guarantee p_i >= 0"); min: always subtract min(p)
+        "priority_shift": "nonneg",
         "protect_demos": True,
         "success_threshold": 0.0,
         "refresh_values": True,
+        "add_successes": True,  # False: successes are not added to D_R (PPO+BC without the reward buffer)
         "save_every_episodes": 20,
     },
     "gail": {
@@ -102,8 +106,25 @@ def _merge(base: dict, extra: dict, where: str, strict: bool = True) -> dict:
                 raise ConfigError(f"{where}: '{key}' must be a mapping")
             out[key] = _merge(base[key], value, f"{where}.{key}", strict)
         else:
-            out[key] = copy.deepcopy(value)
+            out[key] = _coerce(base.get(key), value, f"{where}.{key}")
     return out
+
+
+def _coerce(default: Any, value: Any, where: str) -> Any:
+    """Match the default's type: YAML 1.1 reads ``1e-5`` as a string, ROS users write ``lr: 1e-5``."""
+    if isinstance(default, bool) or default is None:
+        return copy.deepcopy(value)
+    if isinstance(default, float) and isinstance(value, (int, float, str)) and not isinstance(value, bool):
+        try:
+            return float(value)
+        except ValueError:
+            raise ConfigError(f"{where}: expected a number, got '{value}'") from None
+    if isinstance(default, int) and isinstance(value, str):
+        try:
+            return int(float(value)) if float(value).is_integer() else value
+        except ValueError:
+            raise ConfigError(f"{where}: expected an integer, got '{value}'") from None
+    return copy.deepcopy(value)
 
 
 def parse_value(text: str) -> Any:
