@@ -1,0 +1,192 @@
+"""The PPO / PPO+D update (DESIGN.md §4, Eq. 4 of the paper) and the PPO+BC baseline.
+
+Per step, with ``logp_b = log mu(a_t|s_t)`` the *behaviour* log-prob stored in the rollout and
+``A_t`` the (normalised) GAE advantage::
+
+    ratio_t  = exp(log pi_theta(a_t|s_t) - logp_b)
+    L_clip_t = min(ratio_t * A_t, clip(ratio_t, 1 - eps, 1 + eps) * A_t)
+    L_vf_t   = (V_theta(s_t) - R_t)^2
+    loss     = mean_t[-L_clip_t] + value_coef * mean_t[L_vf_t] - entropy_coef * mean_t[H(pi_theta(.|s_t))]
+
+PPO+D needs no special case: a replayed step was "chosen" with probability 1 by the replay
+policy, so its stored ``logp_b`` is 0 and ``ratio_t = pi_theta(a_t|s_t)``, the importance weight
+of the paper's ``pi^{phi,rho}`` behaviour policy. The clipped surrogate then applies unchanged.
+
+PPO+BC (``algo: ppo_bc``): steps whose behaviour log-prob is exactly 0 (replayed with probability
+1) get a behaviour-cloning term instead of the clipped surrogate::
+
+    discrete:   L_bc_t = cross_entropy(logits_t, a_t) = -log_softmax(logits_t)[a_t]
+    continuous: L_bc_t = mean_j (mu_j(s_t) - a_t,j)^2
+    policy term = mean_t[(1 - m_t) * (-L_clip_t) + m_t * bc_coef * L_bc_t],   m_t = [logp_b == 0]
+
+(cross-entropy on the logits, not on probabilities: a known defect of the authors' code). The value
+loss and the entropy bonus are unchanged for all steps.
+
+The value loss is the plain squared error of the paper and SB3 (no 1/2 factor, no value clipping;
+pytorch-a2c-ppo-acktr uses ``0.5 * MSE``, i.e. half the effective ``value_coef``). Gradients are
+clipped to ``max_grad_norm`` (global L2 norm) and applied with Adam (``eps = adam_eps``).
+
+Reported statistics (means over all minibatches of all epochs): ``policy_loss`` (clipped
+surrogate over the PPO steps), ``value_loss``, ``entropy``, ``approx_kl`` (``E[(r - 1) - log r]``,
+over all steps: replayed steps contribute, so under PPO+D it is not an on-policy KL),
+``clip_fraction`` (fraction of steps with ``|r - 1| > eps``), ``bc_loss`` (0 unless ``ppo_bc``),
+``grad_norm`` (before clipping) and ``explained_variance`` of the rollout values.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .storage import RolloutStorage
+
+__all__ = ["PPO", "ppo_losses", "bc_losses", "DEFAULTS"]
+
+DEFAULTS = {
+    "lr": 3e-4,
+    "adam_eps": 1e-5,
+    "clip": 0.2,
+    "epochs": 4,
+    "num_minibatches": 4,
+    "value_coef": 0.5,
+    "entropy_coef": 0.01,
+    "max_grad_norm": 0.5,
+    "norm_adv": True,
+    "bc_coef": 1.0,
+    "algo": "ppo",
+    "seed": None,
+}
+
+ALGOS = ("ppo", "ppo_bc")
+
+
+def bc_losses(actions: torch.Tensor, logits: torch.Tensor | None = None, mean: torch.Tensor | None = None
+              ) -> torch.Tensor:
+    """Per-step behaviour-cloning loss, shape ``actions.shape[:-1]``.
+
+    Discrete: ``F.cross_entropy`` on the *logits* against the action index (``actions[..., 0]``).
+    Continuous: squared error between the Gaussian mean and the action, averaged over action dims.
+    """
+    if logits is not None:
+        n = logits.shape[-1]
+        target = actions[..., 0].long().reshape(-1)
+        return F.cross_entropy(logits.reshape(-1, n), target, reduction="none").reshape(actions.shape[:-1])
+    if mean is None:
+        raise ValueError("bc_losses needs logits (discrete) or mean (continuous)")
+    return (mean - actions).pow(2).mean(-1)
+
+
+def ppo_losses(new_logp, old_logp, adv, values, returns, entropy, clip: float, value_coef: float = 0.5,
+               entropy_coef: float = 0.0, bc_mask=None, bc_loss=None, bc_coef: float = 1.0
+               ) -> dict[str, torch.Tensor]:
+    """The PPO (+BC) loss terms for one minibatch (all inputs of the same shape; see module docstring).
+
+    ``bc_mask`` (bool, optional) marks steps that take ``bc_coef * bc_loss`` instead of the clipped
+    surrogate. Returns tensors: ``loss`` (to minimise), ``policy_loss`` (mean ``-L_clip`` over the
+    non-BC steps), ``bc_loss`` (mean over BC steps, 0 if none), ``value_loss``, ``entropy``,
+    ``ratio`` (per step), ``approx_kl``, ``clip_fraction``.
+    """
+    log_ratio = new_logp - old_logp
+    ratio = torch.exp(log_ratio)
+    surr1 = ratio * adv
+    surr2 = torch.clamp(ratio, 1.0 - clip, 1.0 + clip) * adv
+    pg = -torch.min(surr1, surr2)
+    zero = pg.new_zeros(())
+    if bc_mask is not None:
+        m = bc_mask.to(pg.dtype)
+        n_bc = m.sum()
+        n_pg = m.numel() - n_bc
+        pi_term = ((1.0 - m) * pg + m * (bc_coef * bc_loss)).mean()
+        policy_loss = ((1.0 - m) * pg).sum() / n_pg.clamp(min=1.0)
+        bc_mean = (m * bc_loss).sum() / n_bc.clamp(min=1.0)
+    else:
+        pi_term = pg.mean()
+        policy_loss = pi_term
+        bc_mean = zero
+    value_loss = (values - returns).pow(2).mean()
+    ent = entropy.mean()
+    loss = pi_term + value_coef * value_loss - entropy_coef * ent
+    with torch.no_grad():
+        approx_kl = ((ratio - 1.0) - log_ratio).mean()
+        clip_fraction = ((ratio - 1.0).abs() > clip).float().mean()
+    return {
+        "loss": loss,
+        "policy_loss": policy_loss,
+        "bc_loss": bc_mean,
+        "value_loss": value_loss,
+        "entropy": ent,
+        "ratio": ratio,
+        "approx_kl": approx_kl,
+        "clip_fraction": clip_fraction,
+    }
+
+
+def explained_variance(pred: np.ndarray, target: np.ndarray) -> float:
+    var = float(np.var(target))
+    return float("nan") if var == 0.0 else 1.0 - float(np.var(target - pred)) / var
+
+
+class PPO:
+    """Clipped-surrogate PPO on a :class:`RolloutStorage`; ``algo='ppo_bc'`` for the PPO+BC baseline.
+
+    cfg keys (defaults in :data:`DEFAULTS`): ``lr``, ``adam_eps``, ``clip``, ``epochs``,
+    ``num_minibatches``, ``value_coef``, ``entropy_coef``, ``max_grad_norm``, ``norm_adv``,
+    ``bc_coef``, ``algo``, ``seed`` (minibatch shuffling; ``None`` = torch's global RNG).
+    Keys that are ``None`` take their default.
+    """
+
+    def __init__(self, model, cfg: dict | None = None):
+        # Other keys (gamma, gae_lambda, num_steps, ... of the same ``ppo.*`` config group) are
+        # carried along and ignored here.
+        self.cfg = {**DEFAULTS, **{k: v for k, v in (cfg or {}).items() if v is not None}}
+        if self.cfg["algo"] not in ALGOS:
+            raise ValueError(f"PPO algo must be one of {ALGOS}, got {self.cfg['algo']!r}")
+        self.model = model
+        self.optimizer = torch.optim.Adam(model.parameters(), lr=float(self.cfg["lr"]),
+                                          eps=float(self.cfg["adam_eps"]))
+        self.generator = None
+        if self.cfg["seed"] is not None:
+            self.generator = torch.Generator().manual_seed(int(self.cfg["seed"]))
+
+    def set_lr(self, lr: float) -> None:
+        for g in self.optimizer.param_groups:
+            g["lr"] = float(lr)
+
+    def minibatch_loss(self, mb: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Evaluate the model on one minibatch and return :func:`ppo_losses`' terms."""
+        c = self.cfg
+        out = self.model.evaluate(mb["obs"], mb["hidden0"], mb["starts"], mb["actions"])
+        bc_mask = bc = None
+        if c["algo"] == "ppo_bc":
+            bc_mask = mb["logps"] == 0.0
+            bc = bc_losses(mb["actions"], logits=out.get("logits"), mean=out.get("mean"))
+        return ppo_losses(out["logp"], mb["logps"], mb["advantages"], out["value"], mb["returns"],
+                          out["entropy"], clip=float(c["clip"]), value_coef=float(c["value_coef"]),
+                          entropy_coef=float(c["entropy_coef"]), bc_mask=bc_mask, bc_loss=bc,
+                          bc_coef=float(c["bc_coef"]))
+
+    def update(self, storage: RolloutStorage) -> dict[str, float]:
+        """``epochs`` passes of minibatch SGD over a full storage with returns computed."""
+        c = self.cfg
+        self.model.train()
+        sums: dict[str, float] = defaultdict(float)
+        n = 0
+        for _ in range(int(c["epochs"])):
+            for mb in storage.minibatches(int(c["num_minibatches"]), recurrent=self.model.is_recurrent,
+                                          normalize_advantages=bool(c["norm_adv"]), generator=self.generator):
+                terms = self.minibatch_loss(mb)
+                self.optimizer.zero_grad(set_to_none=True)
+                terms["loss"].backward()
+                grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), float(c["max_grad_norm"]))
+                self.optimizer.step()
+                for k in ("loss", "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "bc_loss"):
+                    sums[k] += float(terms[k].detach())
+                sums["grad_norm"] += float(grad_norm)
+                n += 1
+        stats = {k: v / max(n, 1) for k, v in sums.items()}
+        stats["explained_variance"] = explained_variance(storage.values.ravel(), storage.returns.ravel())
+        stats["updates"] = n
+        return stats

@@ -1,0 +1,97 @@
+"""GAIL discriminator: separation, reward formula, and relabelling of rollout rewards."""
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from gymnasium.spaces import Box, Discrete
+
+from ppod_ros.gail import Discriminator, relabel_rewards
+from ppod_ros.storage import RolloutStorage
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)
+
+
+def _two_distributions(n, rng):
+    """Expert: obs around +1 taking action 0; policy: obs around -1 taking random actions."""
+    eo = rng.normal(1.0, 0.5, (n, 4)).astype(np.float32)
+    ea = np.zeros((n, 1), np.float32)
+    po = rng.normal(-1.0, 0.5, (n, 4)).astype(np.float32)
+    pa = rng.integers(0, 3, (n, 1)).astype(np.float32)
+    return eo, ea, po, pa
+
+
+@pytest.mark.parametrize("grad_pen", [0.0, 10.0])
+def test_discriminator_separates_two_distributions(grad_pen):
+    rng = np.random.default_rng(0)
+    disc = Discriminator((4,), np.float32, Discrete(3), {"grad_pen": grad_pen, "lr": 3e-3})
+    eo, ea, po, pa = _two_distributions(512, rng)
+    first = disc.update(eo[:128], ea[:128], po[:128], pa[:128])
+    last = disc.fit(eo, ea, po, pa, epochs=10, batch_size=128, generator=torch.Generator().manual_seed(0))
+    assert last < first
+    eo2, ea2, po2, pa2 = _two_distributions(256, rng)  # held-out samples
+    with torch.no_grad():
+        acc_e = float((disc.logits(eo2, ea2) > 0).float().mean())
+        acc_p = float((disc.logits(po2, pa2) < 0).float().mean())
+    assert acc_e > 0.95 and acc_p > 0.95
+    assert float(disc.reward(eo2, ea2).mean()) > float(disc.reward(po2, pa2).mean()) + 0.5
+
+
+def test_reward_is_minus_log_one_minus_d_clipped():
+    disc = Discriminator((4,), np.float32, Box(-1, 1, (2,)), {"reward_clip": 3.0})
+    obs = torch.randn(64, 4) * 3
+    act = torch.randn(64, 2)
+    with torch.no_grad():
+        d = torch.sigmoid(disc.logits(obs, act))
+        disc.head[-1].bias.fill_(0.0)
+    r = disc.reward(obs, act, chunk=10)
+    assert r.shape == (64,)
+    assert torch.allclose(r, (-torch.log1p(-d)).clamp(0, 3.0), atol=1e-5)
+    with torch.no_grad():
+        disc.head[-1].bias.fill_(50.0)  # D -> 1: -log(1 - D) -> inf, clipped
+    assert torch.allclose(disc.reward(obs, act), torch.full((64,), 3.0))
+
+
+def test_discrete_actions_are_one_hot():
+    disc = Discriminator((2,), np.float32, Discrete(3), {})
+    a = disc._act(torch.tensor([[2.0], [0.0]]), 2)
+    assert torch.equal(a, F.one_hot(torch.tensor([2, 0]), 3).float())
+
+
+def test_image_discriminator_update_and_reward():
+    shape = (40, 40, 6)
+    disc = Discriminator(shape, np.uint8, Discrete(9), {})
+    rng = np.random.default_rng(0)
+    eo = rng.integers(0, 256, (16, *shape), dtype=np.uint8)
+    po = rng.integers(0, 256, (16, *shape), dtype=np.uint8)
+    a = rng.integers(0, 9, (16, 1)).astype(np.float32)
+    loss = disc.update(eo, a, po, a)
+    assert np.isfinite(loss)
+    r = disc.reward(po, a)
+    assert r.shape == (16,) and (r >= 0).all()
+
+
+def test_relabel_rewards_replaces_storage_rewards_before_returns():
+    rng = np.random.default_rng(1)
+    T, N = 8, 3
+    st = RolloutStorage(T, N, (4,), np.float32, 1, 0)
+    for t in range(T):
+        st.insert(np.arange(N), rng.normal(size=(N, 4)), None, np.zeros(N), rng.integers(0, 3, (N, 1)),
+                  np.zeros(N), np.zeros(N), np.full(N, 100.0), np.zeros(N, bool), np.zeros(N, bool), None)
+    disc = Discriminator((4,), np.float32, Discrete(3), {})
+    expected = disc.reward(st.obs.reshape(-1, 4), st.actions.reshape(-1, 1)).numpy().reshape(T, N)
+    st.compute_returns(np.zeros(N), 0.9, 0.95)
+    env_returns = st.returns.copy()
+    new = relabel_rewards(st, disc)
+    assert not st.returns_computed
+    np.testing.assert_allclose(st.rewards, expected, rtol=1e-6)
+    assert new is st.rewards and (st.rewards < 100).all()
+    st.compute_returns(np.zeros(N), 0.9, 0.95)
+    assert not np.allclose(st.returns, env_returns)  # the GAIL reward drives the value targets
+    # with an env-reward mix
+    st.rewards[:] = 1.0
+    relabel_rewards(st, disc, env_reward_coef=0.5)
+    np.testing.assert_allclose(st.rewards, expected + 0.5, rtol=1e-6)

@@ -1,0 +1,185 @@
+"""Actor-critic models: shapes, SB3-equivalent MLP, distribution maths, GRU masking, replay exactness."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from gymnasium.spaces import Box, Discrete
+
+from ppod_ros.models import CnnGruActorCritic, MlpActorCritic, build_model
+
+SMALL_IMG = (40, 40, 6)  # small but valid for the Nature CNN: keeps the tests fast
+SMALL_CFG = {"gru_hidden": 32}
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)
+
+
+# ---------------------------------------------------------------------------- MLP
+def test_default_kinds():
+    assert isinstance(build_model((8,), np.float32, Discrete(4), {}), MlpActorCritic)
+    assert isinstance(build_model(SMALL_IMG, np.uint8, Discrete(9), SMALL_CFG), CnnGruActorCritic)
+    with pytest.raises(ValueError):
+        build_model((8,), np.float32, Discrete(4), {"kind": "transformer"})
+
+
+def test_mlp_matches_sb3_layout_and_init():
+    m = build_model((8,), np.float32, Discrete(4), {})
+    assert not m.is_recurrent and m.hidden_size == 0 and m.discrete
+    # SB3 MlpPolicy for LunarLander: two separate 8-64-64 tanh trunks, action head 64->4, value 64->1.
+    trunk = (8 * 64 + 64) + (64 * 64 + 64)
+    assert sum(p.numel() for p in m.parameters()) == 2 * trunk + (64 * 4 + 4) + (64 + 1)
+    assert all(isinstance(l, torch.nn.Tanh) for l in m.policy_net if not isinstance(l, torch.nn.Linear))
+    # Orthogonal init: W W^T = gain^2 I on the smaller side.
+    w = m.policy_net[2].weight.detach()
+    assert torch.allclose(w @ w.T, 2.0 * torch.eye(64), atol=1e-4)
+    w = m.policy_head.weight.detach()
+    assert torch.allclose(w @ w.T, 1e-4 * torch.eye(4), atol=1e-7)
+    w = m.value_head.weight.detach()
+    assert torch.allclose(w @ w.T, torch.ones(1, 1), atol=1e-5)
+    assert all(float(l.bias.detach().abs().max()) == 0.0 for l in m.modules() if isinstance(l, torch.nn.Linear))
+    assert m.initial_state(3).shape == (3, 0)
+
+
+def test_mlp_discrete_act_and_evaluate():
+    m = build_model((8,), np.float32, Discrete(4), {})
+    obs = torch.randn(5, 8)
+    a, logp, v, h = m.act(obs, m.initial_state(5), torch.zeros(5))
+    assert a.shape == (5, 1) and a.dtype == torch.float32 and logp.shape == (5,) and v.shape == (5,)
+    assert set(a[:, 0].tolist()) <= {0.0, 1.0, 2.0, 3.0} and h.shape == (5, 0)
+    logits = m.policy_head(m.policy_net(obs))
+    dist = torch.distributions.Categorical(logits=logits)
+    assert torch.allclose(logp, dist.log_prob(a[:, 0].long()), atol=1e-6)
+    ad, _, _, _ = m.act(obs, None, None, deterministic=True)
+    assert torch.equal(ad[:, 0].long(), logits.argmax(-1))
+    # evaluate on (T, N) by flattening
+    out = m.evaluate(obs.reshape(1, 5, 8), m.initial_state(5), torch.zeros(1, 5), a.reshape(1, 5, 1))
+    assert out["logits"].shape == (1, 5, 4)
+    assert torch.allclose(out["logp"][0], logp, atol=1e-6)
+    assert torch.allclose(out["value"][0], v, atol=1e-6)
+    assert torch.allclose(out["entropy"][0], dist.entropy(), atol=1e-6)
+
+
+def test_mlp_continuous_gaussian():
+    m = build_model((3,), np.float32, Box(-1, 1, (2,)), {"log_std_init": -0.5})
+    assert not m.discrete and m.action_dim == 2
+    assert torch.allclose(m.log_std.detach(), torch.full((2,), -0.5))
+    obs = np.random.default_rng(0).normal(size=(6, 3)).astype(np.float32)  # numpy input accepted
+    a, logp, v, _ = m.act(obs)
+    assert a.shape == (6, 2)
+    mean = m.policy_head(m.policy_net(torch.from_numpy(obs)))
+    normal = torch.distributions.Normal(mean, m.log_std.exp())
+    assert torch.allclose(logp, normal.log_prob(a).sum(-1), atol=1e-5)
+    out = m.evaluate(torch.from_numpy(obs).reshape(2, 3, 3), None, torch.zeros(2, 3), a.reshape(2, 3, 2))
+    assert torch.allclose(out["logp"].reshape(-1), logp, atol=1e-5)
+    assert torch.allclose(out["entropy"].reshape(-1), normal.entropy().sum(-1), atol=1e-5)
+    assert torch.allclose(out["mean"].reshape(6, 2), mean, atol=1e-6)
+    ad, _, _, _ = m.act(obs, deterministic=True)
+    assert torch.allclose(ad, mean, atol=1e-6)
+    # unbounded: the env clips
+    m.log_std.data.fill_(2.0)
+    a, _, _, _ = m.act(np.zeros((200, 3), np.float32))
+    assert float(a.abs().max()) > 1.0
+
+
+# ---------------------------------------------------------------------------- CNN + GRU
+def test_cnn_gru_shapes_and_resolutions():
+    m = build_model((84, 84, 12), np.uint8, Discrete(9), {})
+    assert m.is_recurrent and m.hidden_size == 256 and m.fc[0].in_features == 64 * 7 * 7
+    obs = torch.randint(0, 256, (3, 84, 84, 12), dtype=torch.uint8)
+    a, logp, v, h = m.act(obs, m.initial_state(3), torch.ones(3))
+    assert a.shape == (3, 1) and logp.shape == (3,) and v.shape == (3,) and h.shape == (3, 256)
+    m64 = build_model((64, 64, 12), np.uint8, Discrete(9), {"gru_hidden": 64})
+    assert m64.fc[0].in_features == 64 * 4 * 4 and m64.hidden_size == 64
+    with pytest.raises(ValueError, match="too small"):
+        build_model((24, 24, 3), np.uint8, Discrete(9), {})
+
+
+def test_cnn_input_is_channel_last_scaled():
+    m = build_model(SMALL_IMG, np.uint8, Discrete(9), SMALL_CFG)
+    obs = torch.randint(0, 256, (2, *SMALL_IMG), dtype=torch.uint8)
+    manual = m.fc(m.cnn(obs.permute(0, 3, 1, 2).float() / 255.0))
+    assert torch.allclose(m._encode(obs.float() / 255.0), manual)
+    _, _, v, h = m.act(obs, m.initial_state(2), torch.ones(2))
+    h_ref = m.gru(manual.unsqueeze(0), torch.zeros(1, 2, m.hidden_size))[1][0]
+    assert torch.allclose(h, h_ref, atol=1e-6)
+    assert torch.allclose(v, m.value_head(h_ref).squeeze(-1), atol=1e-6)
+
+
+def test_gru_state_zeroed_at_starts():
+    m = build_model(SMALL_IMG, np.uint8, Discrete(9), SMALL_CFG)
+    obs = torch.randint(0, 256, (6, 2, *SMALL_IMG), dtype=torch.uint8)
+    junk = torch.randn(2, m.hidden_size)
+    # act: a start step ignores whatever hidden state it is given
+    _, lp1, v1, h1 = m.act(obs[0], junk, torch.ones(2), deterministic=True)
+    _, lp2, v2, h2 = m.act(obs[0], m.initial_state(2), torch.ones(2), deterministic=True)
+    assert torch.equal(lp1, lp2) and torch.equal(v1, v2) and torch.equal(h1, h2)
+    _, _, _, h3 = m.act(obs[0], junk, torch.zeros(2))
+    assert not torch.allclose(h1, h3)
+    # evaluate: the sequence after a start equals a fresh sequence from a zero state
+    actions = torch.randint(0, 9, (6, 2, 1)).float()
+    starts = torch.zeros(6, 2)
+    starts[3] = 1.0
+    full = m.evaluate(obs, junk, starts, actions)
+    fresh = m.evaluate(obs[3:], m.initial_state(2), torch.ones(3, 2) * torch.tensor([1.0, 0, 0])[:, None],
+                       actions[3:])
+    for k in ("logp", "value", "entropy"):
+        assert torch.allclose(full[k][3:], fresh[k], atol=1e-6)
+    # ... and before the start the junk state does matter
+    zero = m.evaluate(obs, m.initial_state(2), starts, actions)
+    assert not torch.allclose(full["value"][:3], zero["value"][:3])
+
+
+def _rollout_with_resets(m, T, N, rng, mid_episode_start=False):
+    """act() step by step over several episodes per env with resets in the middle."""
+    obs = torch.from_numpy(rng.integers(0, 256, (T, N, *SMALL_IMG), dtype=np.uint8))
+    starts = torch.from_numpy((rng.random((T, N)) < 0.1).astype(np.float32))
+    starts[0] = 1.0
+    starts[7, 0] = 1.0
+    if mid_episode_start:  # envs 1.. are in the middle of an episode at t = 0
+        starts[0, 1:] = 0.0
+    h = torch.randn(N, m.hidden_size) * 0.5  # masked at t = 0 where starts[0] == 1
+    h0 = h.clone()
+    acts, lps, vals = [], [], []
+    for t in range(T):
+        a, lp, v, h = m.act(obs[t], h, starts[t])
+        acts.append(a), lps.append(lp), vals.append(v)
+    return obs, h0, starts, torch.stack(acts), torch.stack(lps), torch.stack(vals)
+
+
+def test_evaluate_reproduces_act_exactly():
+    m = build_model(SMALL_IMG, np.uint8, Discrete(9), SMALL_CFG)
+    rng = np.random.default_rng(1)
+    obs, h0, starts, acts, lps, vals = _rollout_with_resets(m, T=40, N=4, rng=rng, mid_episode_start=True)
+    assert starts[1:].sum() >= 3  # several resets inside the sequence
+    out = m.evaluate(obs, h0, starts, acts)
+    assert (out["logp"] - lps).abs().max() < 1e-6
+    assert (out["value"] - vals).abs().max() < 1e-6
+    # a subset of envs (a recurrent minibatch) too
+    sub = [1, 3]
+    out = m.evaluate(obs[:, sub], h0[sub], starts[:, sub], acts[:, sub])
+    assert (out["logp"] - lps[:, sub]).abs().max() < 1e-6
+    assert (out["value"] - vals[:, sub]).abs().max() < 1e-6
+
+
+def test_continuous_cnn_gru():
+    m = build_model(SMALL_IMG, np.uint8, Box(-1, 1, (3,)), SMALL_CFG)
+    rng = np.random.default_rng(2)
+    obs, h0, starts, acts, lps, vals = _rollout_with_resets(m, T=12, N=2, rng=rng)
+    assert acts.shape == (12, 2, 3)
+    out = m.evaluate(obs, h0, starts, acts)
+    assert out["mean"].shape == (12, 2, 3)
+    assert (out["logp"] - lps).abs().max() < 1e-5 and (out["value"] - vals).abs().max() < 1e-6
+    assert math.isclose(float(out["entropy"][0, 0].detach()), 3 * (0.5 + 0.5 * math.log(2 * math.pi)), rel_tol=1e-6)
+
+
+def test_value_matches_act():
+    m = build_model(SMALL_IMG, np.uint8, Discrete(9), SMALL_CFG)
+    obs = torch.randint(0, 256, (3, *SMALL_IMG), dtype=torch.uint8)
+    h = torch.randn(3, m.hidden_size)
+    s = torch.tensor([1.0, 0.0, 0.0])
+    _, _, v, _ = m.act(obs, h, s)
+    assert torch.equal(m.value(obs, h, s), v)
