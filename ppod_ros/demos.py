@@ -1,0 +1,113 @@
+"""``ppod demos``: make, inspect and check demonstration bags.
+
+    ppod demos make sparse_lunar_lander            # 10 scripted demos -> ppod_ros/data/demos/sparse_lunar_lander
+    ppod demos make sparse_reacher --n 10 --out DIR
+    ppod demos make one_box_easy_mini              # arena demos come from the scripted tele-operator
+    ppod demos info DIR_OR_BAG                     # one line per episode: length, return, success, task
+    ppod demos check DIR_OR_BAG [--task NAME]      # exit 1 if any bag is invalid (names file and problem)
+
+Demos of the vector tasks come from scripted controllers (gymnasium's LunarLander heuristic, an
+inverse-kinematics controller for Reacher); only successful episodes are kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+DATA_DIR = Path(__file__).resolve().parent / "data" / "demos"
+
+# task -> (env id, controller name in ppod_ros.envs.scripted, default count, reset options)
+SCRIPTED = {
+    "sparse_lunar_lander": ("ppod_ros/SparseLunarLander-v0", "lunar_lander_heuristic", 10, None),
+    "sparse_reacher": ("ppod_ros/SparseReacher-v0", "reacher_ik", 10, None),
+    # the corridor demo starts in cell 0 so that it covers every random start cell
+    "corridor": ("ppod_ros/Corridor-v0", "corridor_solver", 1, {"start": 0}),
+}
+
+ARENA_TASKS = ("one_box_easy", "one_box_hard", "two_boxes_easy", "two_boxes_hard")
+
+
+def default_dir(task: str) -> Path:
+    return DATA_DIR / task
+
+
+def make_scripted_demos(task: str, n: int | None = None, out: Path | None = None, seed: int = 0, log=print) -> list[Path]:
+    import ppod_ros.envs  # noqa: F401
+    from ppod_ros.envs import scripted
+
+    from .episode import write_episode
+
+    env_id, ctrl_name, n_default, reset_options = SCRIPTED[task]
+    n = n_default if n is None else n
+    out = default_dir(task) if out is None else Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    episodes = scripted.make_demos(env_id, getattr(scripted, ctrl_name), n, seed, reset_options=reset_options)
+    paths = []
+    for i, ep in enumerate(episodes):
+        ep.meta["task"] = task
+        p = out / f"demo_{i:03d}.mcap"
+        write_episode(p, ep)
+        paths.append(p)
+        log(f"{p}: {len(ep)} steps, return {ep.ret:.3f}")
+    return paths
+
+
+def _bags(target: Path) -> list[Path]:
+    if target.is_file() or (target.is_dir() and (target / "metadata.yaml").exists()):
+        return [target]
+    if target.is_dir():
+        return sorted(target.glob("*.mcap"))
+    raise FileNotFoundError(f"{target}: no such file or folder")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="ppod demos", description="Make, inspect and check demonstration bags.")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    mk = sub.add_parser("make", help="record demonstrations with the task's scripted controller")
+    mk.add_argument("task", help=f"one of {', '.join(SCRIPTED)} or an arena task ({', '.join(ARENA_TASKS)}, with _mini for the reduced variant)")
+    mk.add_argument("--n", type=int, help="number of successful demos (default: the task's)")
+    mk.add_argument("--out", type=Path, help="output folder (default: ppod_ros/data/demos/TASK)")
+    mk.add_argument("--seed", type=int, default=0)
+    for name, helptext in (("info", "list the episodes in a folder or bag"), ("check", "validate bags; exit 1 on any invalid one")):
+        p = sub.add_parser(name, help=helptext)
+        p.add_argument("target", type=Path)
+        p.add_argument("--task", help="also require this task name in the metadata")
+    args = ap.parse_args(argv)
+
+    if args.cmd == "make":
+        if args.task in SCRIPTED:
+            make_scripted_demos(args.task, args.n, args.out, args.seed)
+            return 0
+        base = args.task[:-5] if args.task.endswith("_mini") else args.task
+        if base in ARENA_TASKS:
+            from ppod_ros.envs.arena_tools import make_arena_demos
+
+            out = args.out if args.out is not None else DATA_DIR
+            make_arena_demos(out, tasks=[args.task], seed=args.seed)
+            return 0
+        print(f"ppod demos: unknown task '{args.task}'", file=sys.stderr)
+        return 2
+
+    from .episode import EpisodeFileError, read_episode
+
+    try:
+        bags = _bags(args.target)
+    except FileNotFoundError as exc:
+        print(f"ppod demos: {exc}", file=sys.stderr)
+        return 2
+    bad = 0
+    for bag in bags:
+        try:
+            ep = read_episode(bag, expect_task=args.task)
+        except EpisodeFileError as exc:
+            bad += 1
+            print(f"INVALID {exc}")
+            continue
+        if args.cmd == "info":
+            m = ep.meta
+            print(f"{bag}: task={m.get('task')} length={len(ep)} return={ep.ret:.3f} success={m.get('success')} source={m.get('source')} obs={tuple(ep.obs.shape[1:])}")
+    if args.cmd == "check":
+        print(f"{len(bags) - bad} valid, {bad} invalid")
+    return 1 if bad else 0

@@ -1,0 +1,271 @@
+"""The learner: batched inference over env slots, rollout storage and the PPO(+D) update.
+
+It receives :class:`~ppod_ros.protocol.StepMsg` and answers with
+:class:`~ppod_ros.protocol.ActionMsg`. **No code path here depends on where a step came from**:
+a replayed step is just a step whose executed action happens to be the recorded one and whose
+behaviour log-prob is 0. PPO's ratio ``exp(logp_new - logp_behaviour)`` then equals
+``pi_theta(a|s)`` on replayed steps, which is PPO+D's importance-sampling correction (Eq. 4).
+
+Per slot the learner keeps the frame stack and the GRU state; both restart at every ``t == 0``.
+It stores the *executed* action and the *behaviour* log-prob carried by the next step record, not
+its own choice, so a source that executes something else (a replay, a tele-operator) is learned
+from correctly.
+
+Rollouts: every slot contributes ``num_steps`` transitions. A slot whose share is full is held
+(its step is answered after the update, with the new policy); the update runs when all slots are
+full. In-process all slots fill together; over ROS the hold absorbs jitter between slots.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from .models import build_model
+from .ppo import PPO
+from .protocol import ActionMsg, StepMsg
+from .storage import RolloutStorage
+
+
+@dataclass
+class _Pending:
+    key: tuple[int, int]
+    obs: np.ndarray  # stacked observation s_t
+    hidden: torch.Tensor  # hidden state carried into s_t (before any reset)
+    start: bool
+    value: float
+
+
+class FrameStacker:
+    """Per-slot frame stack over the last axis (images: channels; vectors: features)."""
+
+    def __init__(self, k: int):
+        self.k = k
+        self.frames: deque | None = None
+
+    def reset(self, obs: np.ndarray) -> np.ndarray:
+        self.frames = deque([obs] * self.k, maxlen=self.k)
+        return self.get()
+
+    def push(self, obs: np.ndarray) -> np.ndarray:
+        self.frames.append(obs)
+        return self.get()
+
+    def get(self) -> np.ndarray:
+        return np.concatenate(list(self.frames), axis=-1) if self.k > 1 else self.frames[-1]
+
+
+def stacked_space(obs_space: gym.spaces.Box, k: int) -> tuple[tuple[int, ...], np.dtype]:
+    shape = tuple(obs_space.shape)
+    shape = shape[:-1] + (shape[-1] * k,)
+    return shape, np.dtype(obs_space.dtype)
+
+
+class Learner:
+    def __init__(self, cfg: dict, obs_space, action_space, num_slots: int, logger=None):
+        self.cfg = cfg
+        self.num_slots = num_slots
+        self.action_space = action_space
+        self.k = int(cfg["model"].get("frame_stack", 1))
+        self.obs_shape, self.obs_dtype = stacked_space(obs_space, self.k)
+        self.model = build_model(self.obs_shape, self.obs_dtype, action_space, cfg["model"])
+        ppo_cfg = dict(cfg["ppo"])
+        ppo_cfg["algo"] = "ppo_bc" if cfg["algo"] == "ppo_bc" else "ppo"
+        self.ppo = PPO(self.model, ppo_cfg)
+        self.discrete = isinstance(action_space, gym.spaces.Discrete)
+        self.action_dim = 1 if self.discrete else int(np.prod(action_space.shape))
+        self.num_steps = int(cfg["ppo"]["num_steps"])
+        self.storage = RolloutStorage(
+            self.num_steps, num_slots, self.obs_shape, self.obs_dtype, self.action_dim, self.model.hidden_size
+        )
+        self.gamma = float(cfg["ppo"]["gamma"])
+        self.lam = float(cfg["ppo"]["gae_lambda"])
+        self.stackers = [FrameStacker(self.k) for _ in range(num_slots)]
+        self.hidden = self.model.initial_state(num_slots)
+        self.pending: list[_Pending | None] = [None] * num_slots
+        self.held: dict[int, tuple[StepMsg, np.ndarray, bool]] = {}
+        self.last_values = np.zeros(num_slots, dtype=np.float32)
+        self.frames = 0  # transitions trained on (live and replayed alike)
+        self.updates = 0
+        self.total_frames = int(cfg["total_frames"])
+        self.last_update_stats: dict = {}
+        self.logger = logger
+        self.rejected: dict[str, int] = {}
+        self._t0 = time.perf_counter()
+        self._fps_mark = (time.perf_counter(), 0)
+        self.fps = 0.0
+        self.reward_transform = None  # GAIL relabels rewards before returns are computed
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def done(self) -> bool:
+        return self.frames >= self.total_frames
+
+    def _reject(self, kind: str, detail: str) -> None:
+        self.rejected[kind] = self.rejected.get(kind, 0) + 1
+        if self.logger is not None and self.rejected[kind] == 1:
+            self.logger(f"dropped {kind}: {detail} (further drops of this kind are counted, not logged)")
+
+    def _abandon(self, slot: int) -> None:
+        """The slot's episode stopped without an end flag (its source was lost): treat the last
+        stored transition as a time-limit truncation bootstrapped with the value of the state it
+        reached, so GAE never bootstraps across into the next episode."""
+        p = self.pending[slot]
+        t = int(self.storage.ptr[slot]) - 1
+        if p is not None and t >= 0 and not p.start:
+            self.storage.truncated[t, slot] = True
+            self.storage.final_values[t, slot] = p.value
+        self.pending[slot] = None
+
+    def act(self, msgs: dict[int, StepMsg]) -> dict[int, ActionMsg]:
+        """Answer the given steps; may run the PPO update (then held slots are answered too)."""
+        ready: list[tuple[int, StepMsg, np.ndarray, bool]] = []
+        for slot, msg in msgs.items():
+            if not 0 <= slot < self.num_slots:
+                self._reject("slot", f"slot {slot} outside 0..{self.num_slots - 1}")
+                continue
+            if slot in self.held:
+                self._reject("step", f"slot {slot} sent {msg.key} while its step {self.held[slot][0].key} is held")
+                continue
+            obs = np.asarray(msg.obs)
+            if msg.t == 0:
+                if self.pending[slot] is not None:
+                    self._abandon(slot)
+                stacked = self.stackers[slot].reset(obs)
+                start = True
+            else:
+                p = self.pending[slot]
+                if p is None or p.key != (msg.episode, msg.t - 1):
+                    expect = None if p is None else (p.key[0], p.key[1] + 1)
+                    self._reject("step", f"slot {slot}: step {msg.key} does not follow the pending step (expected {expect})")
+                    continue
+                stacked = self.stackers[slot].push(obs)
+                start = False
+            ready.append((slot, msg, stacked, start))
+        if not ready:
+            return {}
+
+        slots = [r[0] for r in ready]
+        obs_b = np.stack([r[2] for r in ready])
+        starts_b = np.array([r[3] for r in ready], dtype=np.float32)
+        hidden_b = self.hidden[slots]
+        with torch.no_grad():
+            action, logp, value, new_hidden = self.model.act(
+                torch.as_tensor(obs_b), hidden_b, torch.as_tensor(starts_b)
+            )
+        values = value.numpy().astype(np.float64)
+
+        # Complete the transitions that these steps close.
+        ins = [i for i, (_, msg, _, _) in enumerate(ready) if msg.t > 0]
+        if ins:
+            env_ids = np.array([slots[i] for i in ins])
+            prev = [self.pending[slots[i]] for i in ins]
+            msgs_i = [ready[i][1] for i in ins]
+            self.storage.insert(
+                env_ids,
+                obs=np.stack([p.obs for p in prev]),
+                hidden=torch.stack([p.hidden for p in prev]) if self.model.hidden_size else None,
+                starts=np.array([p.start for p in prev], dtype=np.float32),
+                actions=np.stack([np.asarray(m.action, dtype=np.float64).reshape(-1) for m in msgs_i]),
+                logps=np.array([m.logp for m in msgs_i], dtype=np.float32),
+                values=np.array([p.value for p in prev], dtype=np.float32),
+                rewards=np.array([m.reward for m in msgs_i], dtype=np.float32),
+                terminated=np.array([m.terminated for m in msgs_i], dtype=np.float32),
+                truncated=np.array([m.truncated for m in msgs_i], dtype=np.float32),
+                final_values=np.array(
+                    [values[i] if m.truncated else 0.0 for i, m in zip(ins, msgs_i)], dtype=np.float32
+                ),
+            )
+            self.frames += len(ins)
+
+        out: dict[int, ActionMsg] = {}
+        for i, (slot, msg, stacked, start) in enumerate(ready):
+            if msg.t > 0 and self.storage.env_full(slot):
+                # This slot's share is full: keep s_T's old-policy value for GAE, answer after the update.
+                self.last_values[slot] = values[i]
+                self.held[slot] = (msg, stacked, start)
+                self.pending[slot] = None
+                continue
+            out[slot] = self._answer(slot, msg, stacked, start, hidden_b[i], action[i], logp[i], values[i], new_hidden[i])
+
+        if len(self.held) == self.num_slots:
+            out.update(self._update_and_release())
+        return out
+
+    def _answer(self, slot, msg, stacked, start, hidden_before, action, logp, value, new_hidden) -> ActionMsg:
+        self.pending[slot] = None if msg.done else _Pending(msg.key, stacked, hidden_before, start, float(value))
+        if self.model.hidden_size:
+            self.hidden[slot] = new_hidden
+        return ActionMsg(
+            episode=msg.episode,
+            t=msg.t,
+            action=action.numpy().astype(np.float64).reshape(-1),
+            logp=float(logp),
+            value=float(value),
+        )
+
+    def _update_and_release(self) -> dict[int, ActionMsg]:
+        if self.reward_transform is not None:
+            self.reward_transform(self.storage)
+        self.storage.compute_returns(self.last_values, self.gamma, self.lam)
+        self.last_update_stats = self.ppo.update(self.storage)
+        self.storage.reset()
+        self.updates += 1
+        now = time.perf_counter()
+        t_prev, f_prev = self._fps_mark
+        self.fps = (self.frames - f_prev) / max(now - t_prev, 1e-9)
+        self._fps_mark = (now, self.frames)
+        held, self.held = self.held, {}
+        slots = sorted(held)
+        obs_b = np.stack([held[s][1] for s in slots])
+        starts_b = np.array([held[s][2] for s in slots], dtype=np.float32)
+        hidden_b = self.hidden[slots]
+        with torch.no_grad():
+            action, logp, value, new_hidden = self.model.act(torch.as_tensor(obs_b), hidden_b, torch.as_tensor(starts_b))
+        values = value.numpy().astype(np.float64)
+        out = {}
+        for i, s in enumerate(slots):
+            msg, stacked, start = held[s]
+            out[s] = self._answer(s, msg, stacked, start, hidden_b[i], action[i], logp[i], values[i], new_hidden[i])
+        if self.on_update is not None:
+            self.on_update(self)
+        return out
+
+    on_update = None  # callback(learner) after every update (logging, checkpoints)
+
+    # ------------------------------------------------------------------------------------------
+    def stats(self) -> dict:
+        s = {"frames": self.frames, "updates": self.updates, "fps": self.fps}
+        s.update({f"loss/{k}": v for k, v in self.last_update_stats.items()})
+        return s
+
+    def state_dict(self) -> dict:
+        return {
+            "model": self.model.state_dict(),
+            "optimizer": self.ppo.optimizer.state_dict(),
+            "frames": self.frames,
+            "updates": self.updates,
+            "hidden": self.hidden.clone(),
+            "pending": list(self.pending),
+            "stackers": [None if s.frames is None else list(s.frames) for s in self.stackers],
+            "held": dict(self.held),
+            "last_values": self.last_values.copy(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.ppo.optimizer.load_state_dict(state["optimizer"])
+        self.frames = int(state["frames"])
+        self.updates = int(state["updates"])
+        self.hidden = state["hidden"].clone()
+        self.pending = list(state["pending"])
+        for s, frames in zip(self.stackers, state["stackers"]):
+            s.frames = None if frames is None else deque(frames, maxlen=self.k)
+        self.held = dict(state["held"])
+        self.last_values = state["last_values"].copy()
+        self._fps_mark = (time.perf_counter(), self.frames)

@@ -1,0 +1,151 @@
+"""The learner core: source-blindness, replayed steps, frame stacks and GRU resets, rollout holds."""
+
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import ppod_ros.envs  # noqa: F401
+from ppod_ros.config import load_config
+from ppod_ros.episode import EpisodeRecorder
+from ppod_ros.learner import Learner
+from ppod_ros.protocol import ActionMsg, StepMsg
+from ppod_ros.sources import LiveSlot, ReplaySlot
+
+
+def corridor_cfg(**over):
+    o = [f"{k}={v}" for k, v in over.items()]
+    return load_config(None, ["env_id=ppod_ros/Corridor-v0", "ppo.num_steps=64", "ppo.num_minibatches=2", "ppo.epochs=1", *o])
+
+
+def run_episode(learner, slot_src, slot=0, recorder=None):
+    """Drive one whole episode of ``slot_src`` through the learner; returns the StepMsgs."""
+    msg = slot_src.start()
+    seen = [msg]
+    while True:
+        if recorder is not None:
+            recorder.on_step(msg)
+        out = learner.act({slot: msg})
+        a = out[slot]
+        if recorder is not None:
+            ep = recorder.on_action(a)
+            if ep is not None:
+                return seen, ep
+        if slot_src.done:
+            return seen, None
+        msg = slot_src.step(a)
+        seen.append(msg)
+
+
+def test_messages_carry_no_source_field():
+    names = {f.name for f in dataclasses.fields(StepMsg)} | {f.name for f in dataclasses.fields(ActionMsg)}
+    assert not {"source", "is_demo", "replayed", "buffer"} & names
+
+
+def test_replayed_episode_gives_identical_learner_inputs_except_logp():
+    torch.manual_seed(0)
+    cfg = corridor_cfg(num_envs=1)
+    env = gym.make("ppod_ros/Corridor-v0", max_steps=20)
+    learner = Learner(cfg, env.observation_space, env.action_space, 1)
+    live_msgs, ep = run_episode(learner, LiveSlot(env, seed=3), recorder=EpisodeRecorder())
+    assert ep is not None and len(ep) == len(live_msgs) - 1
+    n_live = int(learner.storage.ptr[0])
+
+    torch.manual_seed(0)
+    learner2 = Learner(cfg, env.observation_space, env.action_space, 1)
+    replay_msgs, _ = run_episode(learner2, ReplaySlot(ep))
+    assert len(replay_msgs) == len(live_msgs)
+    for a, b in zip(live_msgs, replay_msgs):
+        assert a.t == b.t
+        np.testing.assert_array_equal(a.obs, b.obs)
+        assert (a.reward, a.terminated, a.truncated) == (b.reward, b.terminated, b.truncated)
+        if a.t > 0:
+            np.testing.assert_array_equal(a.action, b.action)
+            assert b.logp == 0.0
+            assert a.logp < 0.0  # a stochastic live policy never has probability exactly 1
+    # ... and the learner stored the same transitions, differing only in the behaviour log-prob.
+    s1, s2 = learner.storage, learner2.storage
+    assert int(s2.ptr[0]) == n_live
+    for field in ("obs", "starts", "actions", "rewards", "terminated", "truncated", "values"):
+        np.testing.assert_array_equal(getattr(s1, field)[:n_live, 0], getattr(s2, field)[:n_live, 0], err_msg=field)
+    assert np.all(s2.logps[:n_live, 0] == 0.0)
+    assert np.all(s1.logps[:n_live, 0] < 0.0)
+
+
+def test_learner_stores_executed_action_not_its_own_choice():
+    cfg = corridor_cfg(num_envs=1)
+    env = gym.make("ppod_ros/Corridor-v0")
+    learner = Learner(cfg, env.observation_space, env.action_space, 1)
+    obs = np.eye(env.observation_space.shape[0], dtype=np.float32)[0]
+    learner.act({0: StepMsg(episode=5, t=0, obs=obs)})
+    # the source executed action 3 regardless of what the learner chose
+    learner.act({0: StepMsg(episode=5, t=1, obs=obs, reward=0.5, action=np.array([3.0]), logp=0.0)})
+    assert learner.storage.actions[0, 0, 0] == 3.0
+    assert learner.storage.logps[0, 0] == 0.0
+    assert learner.storage.rewards[0, 0] == 0.5
+
+
+def test_step_that_does_not_follow_is_dropped():
+    cfg = corridor_cfg(num_envs=1)
+    env = gym.make("ppod_ros/Corridor-v0")
+    logged = []
+    learner = Learner(cfg, env.observation_space, env.action_space, 1, logger=logged.append)
+    obs = np.zeros(env.observation_space.shape, np.float32)
+    assert 0 in learner.act({0: StepMsg(episode=5, t=0, obs=obs)})
+    assert learner.act({0: StepMsg(episode=5, t=3, obs=obs, action=np.array([0.0]))}) == {}
+    assert learner.act({0: StepMsg(episode=6, t=1, obs=obs, action=np.array([0.0]))}) == {}
+    assert learner.rejected["step"] == 2 and len(logged) == 1  # logged once, counted after
+    assert 0 in learner.act({0: StepMsg(episode=5, t=1, obs=obs, action=np.array([0.0]))})
+
+
+def test_gru_state_and_frame_stack_restart_at_every_episode_start():
+    cfg = load_config(None, ["env_id=ppod_ros/MemoryCue-v0", "model.kind=cnn_gru", "model.gru_hidden=16", "model.frame_stack=2", "ppo.num_steps=50", "ppo.num_minibatches=1"])
+    env = gym.make("ppod_ros/MemoryCue-v0")
+    torch.manual_seed(1)
+    learner = Learner(cfg, env.observation_space, env.action_space, 1)
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 255, env.observation_space.shape, dtype=np.uint8) for _ in range(4)]
+    learner.act({0: StepMsg(episode=1, t=0, obs=frames[0])})
+    learner.act({0: StepMsg(episode=1, t=1, obs=frames[1], action=np.array([0.0]))})
+    learner.act({0: StepMsg(episode=1, t=2, obs=frames[2], action=np.array([0.0]))})
+    assert learner.hidden.abs().sum() > 0  # the GRU carries state inside an episode
+    # A new episode (t = 0) of the same slot: same answer as a fresh learner with the same weights.
+    a1 = learner.act({0: StepMsg(episode=2, t=0, obs=frames[3])})[0]
+    fresh = Learner(cfg, env.observation_space, env.action_space, 1)
+    fresh.model.load_state_dict(learner.model.state_dict())
+    a2 = fresh.act({0: StepMsg(episode=9, t=0, obs=frames[3])})[0]
+    assert a1.value == pytest.approx(a2.value, abs=1e-6)
+    np.testing.assert_array_equal(learner.stackers[0].get(), np.concatenate([frames[3], frames[3]], axis=-1))
+    assert learner.pending[0].start
+
+
+def test_full_slots_are_held_until_every_slot_is_full():
+    cfg = corridor_cfg(num_envs=2, **{"ppo.num_steps": 3})
+    env = gym.make("ppod_ros/Corridor-v0")
+    learner = Learner(cfg, env.observation_space, env.action_space, 2)
+    obs = np.zeros(env.observation_space.shape, np.float32)
+    a = np.array([0.0])
+    learner.act({0: StepMsg(1, 0, obs), 1: StepMsg(2, 0, obs)})
+    for t in (1, 2, 3):
+        out = learner.act({0: StepMsg(1, t, obs, action=a)})
+    assert out == {} and 0 in learner.held and learner.updates == 0  # slot 0 full, slot 1 not yet
+    learner.act({1: StepMsg(2, 1, obs, action=a)})
+    learner.act({1: StepMsg(2, 2, obs, action=a)})
+    out = learner.act({1: StepMsg(2, 3, obs, action=a)})
+    assert learner.updates == 1 and set(out) == {0, 1}  # the update ran and both slots were answered
+    assert out[0].key == (1, 3) and out[1].key == (2, 3)
+    assert learner.frames == 6
+
+
+def test_abandoned_episode_is_cut_as_truncation():
+    cfg = corridor_cfg(num_envs=1)
+    env = gym.make("ppod_ros/Corridor-v0")
+    learner = Learner(cfg, env.observation_space, env.action_space, 1)
+    obs = np.zeros(env.observation_space.shape, np.float32)
+    learner.act({0: StepMsg(1, 0, obs)})
+    learner.act({0: StepMsg(1, 1, obs, action=np.array([0.0]))})
+    v = learner.pending[0].value
+    learner.act({0: StepMsg(2, 0, obs)})  # the source died; a new episode starts on the slot
+    assert learner.storage.truncated[0, 0] and learner.storage.final_values[0, 0] == pytest.approx(v)

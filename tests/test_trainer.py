@@ -1,0 +1,96 @@
+"""In-process trainer: checkpoints/resume, and learning mechanics on small problems.
+
+The learning checks are seeded and sized so that their outcome is certain with margin on these
+2-core machines (each well under three minutes).
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ppod_ros.config import load_config
+from ppod_ros.trainer import Trainer, main as train_main
+
+ROOT = Path(__file__).resolve().parents[1]
+QUIET = ["log.progress=false", "log.tensorboard=false"]
+
+
+def cfg_for(name, tmp_path, *over):
+    return load_config(ROOT / "config" / name, [f"run_dir={tmp_path}", *QUIET, *over])
+
+
+def params(model):
+    return torch.cat([p.detach().flatten() for p in model.parameters()])
+
+
+@pytest.mark.parametrize("algo", ["ppo", "ppod"])
+def test_resume_is_bit_identical(tmp_path, algo):
+    n, T = 4, 32
+    base = ["ppo.num_steps=32", "ppo.num_minibatches=2", "ppo.epochs=2", f"num_envs={n}", f"algo={algo}", "log.checkpoint_every=0"]
+    # uninterrupted: 4 updates
+    full = Trainer(cfg_for("test_corridor.yaml", tmp_path / "a", *base, f"total_frames={4 * n * T}"))
+    full.run()
+    # interrupted after 3 updates, resumed in a fresh Trainer for the 4th
+    part = Trainer(cfg_for("test_corridor.yaml", tmp_path / "b", *base, f"total_frames={3 * n * T}"))
+    part.run()
+    assert part.learner.updates == 3
+    resumed = Trainer(cfg_for("test_corridor.yaml", tmp_path / "b", *base, f"total_frames={4 * n * T}"))
+    resumed.load_checkpoint()
+    resumed.run()
+    assert resumed.learner.updates == full.learner.updates == 4
+    assert torch.equal(params(resumed.learner.model), params(full.learner.model))
+    assert resumed.coord.stats()["live_episodes"] == full.coord.stats()["live_episodes"]
+    # and the optimiser state matches too
+    s1, s2 = full.learner.ppo.optimizer.state_dict()["state"], resumed.learner.ppo.optimizer.state_dict()["state"]
+    assert all(torch.equal(s1[k]["exp_avg"], s2[k]["exp_avg"]) for k in s1)
+
+
+def test_resume_without_checkpoint_is_a_clear_error(tmp_path, capsys):
+    rc = train_main([str(ROOT / "config" / "test_corridor.yaml"), "--resume", "--run-dir", str(tmp_path / "none"), "--no-progress"])
+    assert rc == 2
+    assert "no checkpoint" in capsys.readouterr().err
+
+
+def test_checkpoints_written_every_n_updates(tmp_path):
+    cfg = cfg_for("test_corridor.yaml", tmp_path, "ppo.num_steps=16", "num_envs=2", "total_frames=96", "log.checkpoint_every=1", "log.tensorboard=true")
+    Trainer(cfg).run()
+    assert (tmp_path / "checkpoint.pt").exists()
+    assert (tmp_path / "replay" / "index.json").exists()
+    assert any((tmp_path / "tb").iterdir())
+    ck = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert ck["learner"]["updates"] == 3
+
+
+@pytest.mark.slow
+def test_vanilla_ppo_solves_cartpole(tmp_path):
+    tr = Trainer(cfg_for("cartpole.yaml", tmp_path))
+    s = tr.run()
+    # CartPole-v1 is solved at a mean return of 475; a random policy scores about 22.
+    last = [h["mean_return"] for h in s["history"][-5:]]
+    assert min(last) > 300, last
+
+
+@pytest.mark.slow
+def test_ppod_solves_corridor_where_vanilla_ppo_never_succeeds(tmp_path):
+    ppod = Trainer(cfg_for("test_corridor.yaml", tmp_path / "ppod", "algo=ppod")).run()
+    ppo = Trainer(cfg_for("test_corridor.yaml", tmp_path / "ppo", "algo=ppo")).run()
+    # PPO+D: one demonstration is enough to solve it (measured: 1.0 from about 20k frames on).
+    assert ppod["success_rate"] >= 0.9, ppod["history"][-1]
+    assert ppod["dr_size"] > 1  # its own successes entered D_R
+    assert ppod["rho"] == pytest.approx(0.1)  # phi = 0: Eq. 5 moves nothing
+    # Vanilla PPO with the same budget: a random policy succeeds with probability ~1.5e-6 per episode.
+    assert max(h["success_rate"] for h in ppo["history"] if h["success_rate"] == h["success_rate"]) == 0.0
+    assert ppo["episodes_dr"] == 0 and ppo["episodes_dv"] == 0
+
+
+@pytest.mark.slow
+def test_gru_policy_solves_memory_task_feedforward_cannot(tmp_path):
+    common = ["env_id=ppod_ros/MemoryCue-v0", "num_envs=8", "ppo.num_steps=40", "ppo.num_minibatches=2", "ppo.epochs=4",
+              "ppo.lr=0.001", "ppo.entropy_coef=0.01", "ppo.gamma=0.99", "total_frames=40000", "algo=ppo", "log.window=200"]
+    gru = Trainer(cfg_for("cartpole.yaml", tmp_path / "gru", *common, "model.kind=cnn_gru", "model.gru_hidden=64")).run()
+    # The feed-forward baseline sees the same image stream through an MLP (no memory).
+    ff = Trainer(cfg_for("cartpole.yaml", tmp_path / "ff", *common, "env_id=ppod_ros/MemoryCueVector-v0", "model.kind=mlp")).run()
+    assert gru["success_rate"] >= 0.9, gru["history"][-1]
+    assert 0.3 <= ff["success_rate"] <= 0.7  # a memoryless policy can only guess
