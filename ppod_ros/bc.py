@@ -66,7 +66,7 @@ def fit_bc(learner: Learner, episodes, epochs: int, lr: float, batch_size: int, 
             opt.zero_grad()
             loss.backward()
             opt.step()
-            losses.append(float(loss))
+            losses.append(float(loss.detach()))
     return losses
 
 

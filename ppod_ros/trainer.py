@@ -116,13 +116,25 @@ class Trainer:
         self._progress = None
         self.gail = None
         if cfg["algo"] == "gail":
-            from .gail import Discriminator, relabel_rewards
+            from .gail import Discriminator
 
             if not self.store.stats().get("dr_size", self.n_demos):
                 raise ConfigError("algo gail needs demonstrations (demo_dir)")
             self.gail = Discriminator(self.learner.obs_shape, self.learner.obs_dtype, self.envs[0].action_space, cfg["gail"])
             self._expert = self._expert_batch()
-            self.learner.reward_transform = lambda storage: relabel_rewards(storage, self.gail, expert=self._expert)
+            self.learner.reward_transform = self._gail_rewards
+
+    def _gail_rewards(self, storage) -> None:
+        """GAIL: fit the discriminator on expert vs. this rollout's (s, a), then let its reward
+        -log(1 - D(s, a)) replace the env reward in the rollout before returns are computed."""
+        from .gail import relabel_rewards
+
+        g = self.cfg["gail"]
+        T, N = storage.num_steps, storage.num_envs
+        pol_obs = storage.obs.reshape(T * N, *storage.obs_shape)
+        pol_act = storage.actions.reshape(T * N, storage.action_dim)
+        self.gail_loss = self.gail.fit(self._expert[0], self._expert[1], pol_obs, pol_act, epochs=int(g["epochs"]), batch_size=int(g["batch_size"]))
+        relabel_rewards(storage, self.gail)
 
     def _coordinator(self, seed: int) -> Coordinator:
         c = self.cfg

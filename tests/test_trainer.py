@@ -94,3 +94,30 @@ def test_gru_policy_solves_memory_task_feedforward_cannot(tmp_path):
     ff = Trainer(cfg_for("cartpole.yaml", tmp_path / "ff", *common, "env_id=ppod_ros/MemoryCueVector-v0", "model.kind=mlp")).run()
     assert gru["success_rate"] >= 0.9, gru["history"][-1]
     assert 0.3 <= ff["success_rate"] <= 0.7  # a memoryless policy can only guess
+
+
+def test_gail_reward_is_what_ppo_optimises(tmp_path):
+    """The discriminator's reward replaces the env reward before GAE (the authors' code lost it)."""
+    cfg = cfg_for("test_corridor.yaml", tmp_path, "algo=gail", "ppo.num_steps=32", "num_envs=2", "total_frames=64", "log.checkpoint_every=0")
+    tr = Trainer(cfg)
+    seen = {}
+    orig = tr.learner.storage.compute_returns
+
+    def spy(last_values, gamma, lam):
+        seen["rewards"] = tr.learner.storage.rewards.copy()
+        orig(last_values, gamma, lam)
+
+    tr.learner.storage.compute_returns = spy
+    tr.run()
+    r = seen["rewards"]
+    # corridor env rewards are 0 except at the goal; -log(1 - D) is strictly positive and varies
+    assert np.all(r > 0) and r.std() > 0
+    assert np.isfinite(tr.gail_loss)
+
+
+def test_bc_baseline_learns_from_the_demo(tmp_path):
+    from ppod_ros.trainer import train
+
+    cfg = cfg_for("test_corridor.yaml", tmp_path, "algo=bc", "bc.epochs=300", "bc.eval_episodes=20")
+    res = train(cfg, log=lambda *_: None)
+    assert res["demos"] == 1 and res["success_rate"] >= 0.9
