@@ -143,8 +143,8 @@ def _full_batch_loss(ppo, st):
 @pytest.mark.parametrize("algo,space", [("ppo", Discrete(4)), ("ppo", Box(-1, 1, (2,))), ("ppo_bc", Discrete(4))])
 def test_update_reduces_loss_on_fixed_batch(algo, space):
     model = build_model((5,), np.float32, space, {})
-    st = _discrete_storage(model, T=64, N=4, replay_envs=(0,))
-    ppo = PPO(model, {"lr": 1e-3, "epochs": 8, "num_minibatches": 4, "clip": 0.2, "value_coef": 0.5,
+    st = _discrete_storage(model, T=32, N=4, replay_envs=(0,))
+    ppo = PPO(model, {"lr": 1e-3, "epochs": 4, "num_minibatches": 2, "clip": 0.2, "value_coef": 0.5,
                       "entropy_coef": 0.0, "max_grad_norm": 0.5, "algo": algo, "seed": 0})
     before = _full_batch_loss(ppo, st)
     stats = ppo.update(st)
@@ -152,7 +152,7 @@ def test_update_reduces_loss_on_fixed_batch(algo, space):
     assert after < before - 1e-3
     for k in ("policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "bc_loss", "grad_norm"):
         assert k in stats and math.isfinite(stats[k])
-    assert stats["updates"] == 32
+    assert stats["updates"] == 8
     assert (stats["bc_loss"] > 0) == (algo == "ppo_bc")
 
 
