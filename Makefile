@@ -20,7 +20,7 @@ $(STAMP): pyproject.toml constraints.txt
 install: $(STAMP)
 
 train: $(STAMP)
-	$(VENV)/bin/ppod train $(CONFIG) $(ARGS)
+	$(VENV)/bin/ppod launch $(CONFIG) $(ARGS)
 
 test: $(STAMP)
 	$(PY) -m pytest $(ARGS)

@@ -20,6 +20,12 @@ import yaml
 
 NODE_SECTIONS = ("sim_node", "replay_node", "learner_node")
 
+
+def _ros_defaults() -> dict:
+    from .rosenv import ROS_DEFAULTS  # plain data; rosenv imports nothing from ROS at module level
+
+    return dict(ROS_DEFAULTS)
+
 DEFAULTS: dict[str, Any] = {
     "task": "",  # name written into episode metadata; defaults to env_id
     "env_id": "ppod_ros/SparseLunarLander-v0",
@@ -83,6 +89,8 @@ DEFAULTS: dict[str, Any] = {
         "lr": 1e-3,
         "eval_episodes": 20,
     },
+    # ROS-only settings (slot names, modes, timeouts); documented in ppod_ros/rosenv.py and docs/ros.md
+    "ros": _ros_defaults(),
     "log": {
         "checkpoint_every": 10,  # updates
         "tensorboard": True,

@@ -1,0 +1,334 @@
+"""``ppod launch CONFIG``: the whole ROS 2 stack, one process per node (ros2 launch is not
+available from the wheels).
+
+* Reads CONFIG like ``ppod train`` does (``load_config``: defaults, ``/**``, the node sections,
+  then ``--set`` overrides) and writes the merged result to ``run_dir/launch_params.yaml`` as a
+  ``/**`` parameter file, so that all nodes see the same values (a node section in CONFIG
+  applies to the whole stack here, as in the in-process trainer).
+* Starts ``replay_node``, ``sim_node`` (``ros.sim_processes`` of them, splitting the slots; named
+  ``sim_node_0`` ... when more than one) and ``learner_node``, each as ``python -m <node>.main
+  --ros-args --params-file run_dir/launch_params.yaml -r __node:=<name>``, with the full parent
+  environment (the ROS wheels need ``LD_LIBRARY_PATH``) plus ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``
+  unless the user set it, and ``ROS_DOMAIN_ID`` = ``--domain-id``, else the user's
+  ``ROS_DOMAIN_ID``, else :data:`ppod_ros.rosenv.DEFAULT_DOMAIN_ID`.
+* Prefixes every output line of a node with its name (coloured on a terminal) and keeps a copy in
+  ``run_dir/logs/<name>.log``.
+* Ctrl-C / SIGTERM stops every node: SIGINT, then SIGTERM after ``--grace`` seconds, then SIGKILL.
+  Children die with the launcher even if it is killed (``PR_SET_PDEATHSIG``).
+* A node that dies is reported with its exit code; exit code 2 (a configuration error) stops the
+  stack; otherwise, with ``--respawn`` (or ``ros.respawn: true``) it is restarted after
+  ``ros.respawn_delay`` s (replay_node and learner_node with ``ros.resume:=true``, so they
+  continue from ``run_dir``); without, the stack is stopped and the launcher exits with code 1.
+* When ``learner_node`` exits with code 0 (frame budget reached) the other nodes are stopped and the
+  launcher exits with 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .rosenv import DEFAULT_DOMAIN_ID, effective_domain_id, ros_environment
+
+COLOURS = ("\033[36m", "\033[33m", "\033[35m", "\033[32m", "\033[34m", "\033[31m")
+RESET = "\033[0m"
+MAX_RESPAWNS = 20  # per node; a node that keeps dying stops the stack
+
+
+def _set_pdeathsig() -> None:  # runs in the child between fork and exec
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except Exception:  # noqa: BLE001 - best effort, not on every platform
+        pass
+
+
+def _describe_exit(code: int) -> str:
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name} (exit code {code})"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit code {code}"
+
+
+@dataclass
+class NodeSpec:
+    name: str
+    module: str  # 'sim_node.main'
+    extra: list[str] = field(default_factory=list)  # more --ros-args
+    resume_on_respawn: bool = False
+
+
+class _Child:
+    def __init__(self, spec: NodeSpec, colour: str):
+        self.spec = spec
+        self.colour = colour
+        self.proc: subprocess.Popen | None = None
+        self.reader: threading.Thread | None = None
+        self.respawns = 0
+        self.restart_at: float | None = None
+        self.finished = False  # exited and will not be restarted
+
+
+class Launcher:
+    def __init__(self, specs: list[NodeSpec], params_file: Path, env: dict, log_dir: Path | None,
+                 respawn: bool = False, respawn_delay: float = 1.0, grace: float = 10.0,
+                 colour: bool | None = None, out=None, python: str | None = None):
+        self.params_file = Path(params_file)
+        self.env = env
+        self.log_dir = log_dir
+        self.respawn = respawn
+        self.respawn_delay = respawn_delay
+        self.grace = grace
+        self.out = out or sys.stdout
+        self.colour = self.out.isatty() if colour is None else colour
+        self.python = python or sys.executable
+        self.children = [_Child(s, COLOURS[i % len(COLOURS)]) for i, s in enumerate(specs)]
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.width = max(len(s.name) for s in specs)
+
+    # -- output -----------------------------------------------------------------------------
+    def say(self, text: str, name: str = "launch", colour: str = "\033[1m") -> None:
+        tag = f"[{name}]".ljust(self.width + 2)
+        with self._lock:
+            if self.colour:
+                self.out.write(f"{colour}{tag}{RESET} {text}\n")
+            else:
+                self.out.write(f"{tag} {text}\n")
+            self.out.flush()
+
+    def _pump(self, child: _Child, proc: subprocess.Popen) -> None:
+        log = None
+        if self.log_dir is not None:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            log = open(self.log_dir / f"{child.spec.name}.log", "a", buffering=1)
+        try:
+            for raw in iter(proc.stdout.readline, b""):
+                line = raw.decode(errors="replace").rstrip("\n")
+                if log is not None:
+                    log.write(line + "\n")
+                self.say(line, child.spec.name, child.colour)
+        finally:
+            if log is not None:
+                log.close()
+
+    # -- processes --------------------------------------------------------------------------
+    def command(self, child: _Child) -> list[str]:
+        s = child.spec
+        cmd = [self.python, "-m", s.module, "--ros-args", "--params-file", str(self.params_file),
+               "-r", f"__node:={s.name}", *s.extra]
+        if child.respawns and s.resume_on_respawn:
+            cmd += ["-p", "ros.resume:=true"]
+        return cmd
+
+    def start(self, child: _Child) -> None:
+        env = dict(self.env)
+        env.setdefault("PYTHONUNBUFFERED", "1")
+        if self.colour:
+            env.setdefault("RCUTILS_COLORIZED_OUTPUT", "1")
+        child.proc = subprocess.Popen(
+            self.command(child), env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_set_pdeathsig)
+        child.restart_at = None
+        child.reader = threading.Thread(target=self._pump, args=(child, child.proc), daemon=True)
+        child.reader.start()
+        self.say(f"started {child.spec.name} (pid {child.proc.pid})")
+
+    def _signal(self, proc: subprocess.Popen, sig: int) -> None:
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            pass
+        except PermissionError:
+            proc.send_signal(sig)
+
+    def stop_all(self) -> None:
+        live = [c for c in self.children if c.proc is not None and c.proc.poll() is None]
+        for sig, wait in ((signal.SIGINT, self.grace), (signal.SIGTERM, 5.0), (signal.SIGKILL, 5.0)):
+            live = [c for c in live if c.proc.poll() is None]
+            if not live:
+                break
+            if sig != signal.SIGINT:
+                self.say(f"{', '.join(c.spec.name for c in live)} still running: sending {signal.Signals(sig).name}")
+            for c in live:
+                self._signal(c.proc, sig)
+            deadline = time.monotonic() + wait
+            while time.monotonic() < deadline and any(c.proc.poll() is None for c in live):
+                time.sleep(0.05)
+        for c in self.children:
+            if c.proc is not None:
+                if c.proc.poll() is not None:
+                    # clean up what a killed child left in its process group
+                    self._signal(c.proc, signal.SIGKILL)
+                if c.reader is not None:
+                    c.reader.join(timeout=2.0)
+                code = c.proc.poll()
+                if code is not None and not c.finished:
+                    self.say(f"{c.spec.name} stopped ({_describe_exit(code)})")
+
+    def request_stop(self, *_args) -> None:
+        self._stop.set()
+
+    def run(self, install_signals: bool = True) -> int:
+        if install_signals:
+            old = {s: signal.signal(s, self.request_stop) for s in (signal.SIGINT, signal.SIGTERM)}
+        try:
+            for c in self.children:
+                self.start(c)
+            return self._monitor()
+        finally:
+            self.stop_all()
+            if install_signals:
+                for s, h in old.items():
+                    signal.signal(s, h)
+
+    def _monitor(self) -> int:
+        while not self._stop.is_set():
+            now = time.monotonic()
+            for c in self.children:
+                if c.finished:
+                    continue
+                if c.proc is None or c.restart_at is not None:
+                    if c.restart_at is not None and now >= c.restart_at:
+                        self.start(c)
+                    continue
+                code = c.proc.poll()
+                if code is None:
+                    continue
+                if c.reader is not None:
+                    c.reader.join(timeout=2.0)
+                if c.spec.name.startswith("learner") and code == 0:
+                    c.finished = True
+                    self.say(f"{c.spec.name} finished (frame budget reached): stopping the stack")
+                    return 0
+                self.say(f"{c.spec.name} died ({_describe_exit(code)})")
+                if code == 2:
+                    c.finished = True
+                    self.say(f"{c.spec.name} could not start (configuration error, see its output): "
+                             f"stopping the stack")
+                    return 1
+                if self.respawn and c.respawns < MAX_RESPAWNS:
+                    c.respawns += 1
+                    c.restart_at = now + self.respawn_delay
+                    self.say(f"respawning {c.spec.name} in {self.respawn_delay:g} s "
+                             f"(respawn {c.respawns}/{MAX_RESPAWNS})")
+                    continue
+                c.finished = True
+                self.say(f"{c.spec.name} is not respawned: stopping the stack")
+                return 1
+            self._stop.wait(0.1)
+        self.say("stop requested: stopping the stack")
+        return 0
+
+
+# --- config -> parameter file -------------------------------------------------------------------
+def params_document(cfg: dict) -> dict:
+    """The merged config as a ``/**`` ROS parameter file document (empty mappings dropped: a
+    parameter needs a value)."""
+
+    def clean(d: dict) -> dict:
+        out = {}
+        for k, v in d.items():
+            if isinstance(v, dict):
+                v = clean(v)
+                if not v:
+                    continue
+            elif isinstance(v, (list, tuple)) and not v:
+                continue
+            out[k] = list(v) if isinstance(v, tuple) else v
+        return out
+
+    return {"/**": {"ros__parameters": clean(cfg)}}
+
+
+def write_params_file(cfg: dict, path: Path) -> Path:
+    import yaml
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("# written by `ppod launch`: the merged config every node of this run loaded\n"
+                   + yaml.safe_dump(params_document(cfg), sort_keys=False, default_flow_style=None))
+    tmp.replace(path)
+    return path
+
+
+def node_specs(cfg: dict) -> list[NodeSpec]:
+    ros = cfg.get("ros", {})
+    n = int(cfg["num_envs"])
+    k = max(1, min(int(ros.get("sim_processes", 1)), n))
+    specs = [NodeSpec("replay_node", "replay_node.main", resume_on_respawn=True)]
+    if k == 1:
+        specs.append(NodeSpec("sim_node", "sim_node.main"))
+    else:
+        first = 0
+        for i in range(k):
+            size = n // k + (1 if i < n % k else 0)
+            specs.append(NodeSpec(f"sim_node_{i}", "sim_node.main",
+                                  ["-p", f"ros.first_slot:={first}", "-p", f"ros.num_slots:={size}"]))
+            first += size
+    specs.append(NodeSpec("learner_node", "learner_node.main", resume_on_respawn=True))
+    return specs
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(
+        prog="ppod launch",
+        description="Start sim_node, replay_node and learner_node for a config file (like ros2 launch).")
+    ap.add_argument("config", help="config/*.yaml (ros__parameters file)")
+    ap.add_argument("--domain-id", type=int, default=None,
+                    help=f"ROS_DOMAIN_ID for the stack (default: $ROS_DOMAIN_ID, else {DEFAULT_DOMAIN_ID})")
+    ap.add_argument("--respawn", action="store_true", help="restart nodes that die (ros.respawn)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="GROUP.KEY=VALUE",
+                    help="override a parameter, e.g. --set ppo.lr=1e-4 (repeatable)")
+    ap.add_argument("--frames", type=int, help="shortcut for --set total_frames=N")
+    ap.add_argument("--run-dir", help="shortcut for --set run_dir=DIR")
+    ap.add_argument("--grace", type=float, default=10.0,
+                    help="seconds between SIGINT and SIGTERM when stopping (default 10)")
+    ap.add_argument("--no-color", action="store_true", help="no colours in the output")
+    args = ap.parse_args(argv)
+
+    from .config import ConfigError, load_config
+
+    overrides = list(args.overrides)
+    if args.frames is not None:
+        overrides.append(f"total_frames={args.frames}")
+    if args.run_dir:
+        overrides.append(f"run_dir={args.run_dir}")
+    try:
+        cfg = load_config(args.config, overrides)
+    except ConfigError as exc:
+        print(f"ppod launch: {exc}", file=sys.stderr)
+        return 2
+    if args.respawn:
+        cfg["ros"]["respawn"] = True
+    try:
+        env = ros_environment(domain_id=args.domain_id)
+        domain = effective_domain_id(env)
+    except ValueError as exc:
+        print(f"ppod launch: {exc}", file=sys.stderr)
+        return 2
+    env["ROS_DOMAIN_ID"] = str(domain)
+    run_dir = Path(cfg["run_dir"])
+    params = write_params_file(cfg, run_dir / "launch_params.yaml")
+    launcher = Launcher(node_specs(cfg), params, env, run_dir / "logs", respawn=bool(cfg["ros"]["respawn"]),
+                        respawn_delay=float(cfg["ros"]["respawn_delay"]), grace=args.grace,
+                        colour=False if args.no_color else None)
+    launcher.say(f"{cfg['algo']} on {cfg['env_id']}, {cfg['num_envs']} slots; ROS_DOMAIN_ID={domain}, "
+                 f"ROS_AUTOMATIC_DISCOVERY_RANGE={env['ROS_AUTOMATIC_DISCOVERY_RANGE']}; run_dir {run_dir}; "
+                 f"parameters {params}")
+    return launcher.run()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

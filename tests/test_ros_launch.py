@@ -1,0 +1,95 @@
+"""The launcher and the whole stack as real processes: clean start/stop with prefixed logs, and
+PPO+D learning the Corridor through ROS while sim_node is killed (-9) mid-episode and respawned."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.ros
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG = REPO / "config" / "test_corridor.yaml"
+DEMOS = REPO / "ppod_ros" / "data" / "demos" / "corridor"
+
+
+def _launch(node_procs, ros_domain, run_dir, *extra):
+    return node_procs([sys.executable, "-m", "ppod_ros.cli", "launch", str(CONFIG), "--domain-id", str(ros_domain),
+                       "--run-dir", str(run_dir), "--no-color", "--set", f"demo_dir={DEMOS}",
+                       "--set", "log.tensorboard=false", "--set", "ros.resend_timeout=0.5", *extra],
+                      name="launch", ros_args=False)
+
+
+def _pids(out: str) -> dict[str, int]:
+    return {m.group(1): int(m.group(2)) for m in re.finditer(r"started (\w+) \(pid (\d+)\)", out)}
+
+
+def _gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    try:  # a zombie is gone too
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] == "Z"
+    except OSError:
+        return True
+
+
+def test_launch_starts_and_stops_the_stack(node_procs, ros_env, ros_domain, tmp_path):
+    run_dir = tmp_path / "run"
+    launch = _launch(node_procs, ros_domain, run_dir, "--frames", "100000000")
+    out = launch.wait_for_output("update 1:", 120)
+    pids = _pids(out)
+    assert set(pids) == {"sim_node", "replay_node", "learner_node"}
+    os.killpg(launch.pid, signal.SIGINT)  # Ctrl-C
+    assert launch.proc.wait(60) == 0
+    out = launch.output()
+    for name in pids:
+        assert re.search(rf"^\[{name}\] +\[INFO\]", out, re.M), f"no prefixed log line of {name}:\n{out[-3000:]}"
+        assert f"{name} stopped (exit code 0)" in out, out[-3000:]
+        assert _gone(pids[name])
+    assert "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST" in out and f"ROS_DOMAIN_ID={ros_domain}" in out
+    assert "replay store saved" in out and (run_dir / "replay").is_dir()
+    assert (run_dir / "checkpoint.pt").exists() and (run_dir / "launch_params.yaml").exists()
+    assert (run_dir / "logs" / "learner_node.log").read_text().strip()
+
+
+def test_stack_learns_corridor_and_survives_a_killed_sim(node_procs, ros_env, ros_domain, tmp_path):
+    from ppod_ros.replay import ReplayStore
+
+    run_dir = tmp_path / "run"
+    launch = _launch(node_procs, ros_domain, run_dir, "--frames", "30000", "--respawn",
+                     "--set", "ros.respawn_delay=0.5")
+    out = launch.wait_for_output("update 3:", 180)
+    sim_pid = _pids(out)["sim_node"]
+    os.kill(sim_pid, signal.SIGKILL)  # mid-episode: 8 slots are stepping
+    launch.wait_for_output("sim_node died (killed by SIGKILL", 30)
+    launch.wait_for_output("respawning sim_node", 30)
+    assert launch.proc.wait(420) == 0, launch.output()[-4000:]
+    out = launch.output()
+    assert "source lost mid-episode" in out, out[-4000:]
+    assert "learner_node finished (frame budget reached)" in out
+
+    import json
+
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["frames"] >= 30000
+    assert summary["replay/lost_episodes"] >= 1
+    # learned: the live success rate over the last episodes (a random policy: ~1e-6)
+    assert summary["replay/success_rate"] >= 0.8, summary.get("history", [])[-3:]
+
+    store = ReplayStore.load(run_dir / "replay", {"rho": 0.1, "phi": 0.0})
+    eps = store.dr_episodes() + store.dv_episodes()
+    assert len(eps) > 1
+    for ep in eps:  # whole episodes only: every one ends with an end flag, nothing partial
+        T = len(ep)
+        assert ep.obs.shape[0] == T + 1 and (ep.terminated[-1] or ep.truncated[-1])
+        assert not (ep.terminated[:-1].any() or ep.truncated[:-1].any())
+        if ep.meta.get("source") == "live":
+            assert ep.ret == 1.0 and np.isfinite(ep.values[:-1]).mean() > 0.9
