@@ -143,6 +143,7 @@ ROS_DEFAULTS: dict = {
     "cmd_vel_timeout": 0.5,
     "preview_hz": 0.0,
     "resend_timeout": 2.0,
+    "lost_timeout": 15.0,
     "slot_timeout": 60.0,
     "diagnostics_period": 1.0,
     "save_every_s": 120.0,
@@ -166,9 +167,10 @@ ROS_PARAM_DOCS: dict[str, tuple[str, str]] = {
     "resend_timeout": ("sim_node, replay_node", "a source re-publishes a step not answered within this many "
                                                 "seconds (lost messages, late subscribers; also the slot's "
                                                 "heartbeat); 0: never"),
+    "lost_timeout": ("replay_node", "a live slot with nothing heard (not even a re-sent step) for this many seconds has "
+                                    "lost its source: the partial episode is dropped and the slot restarts"),
     "slot_timeout": ("replay_node", "a slot with no progress for this many seconds has lost its source "
-                                    "(the partial episode is dropped); a silent one is lost after "
-                                    "3 x `resend_timeout` + 1 s"),
+                                    "(the partial episode is dropped); a silent one is lost after `lost_timeout`"),
     "diagnostics_period": ("all nodes", "seconds between `/diagnostics` messages; 0: none"),
     "save_every_s": ("replay_node", "save the replay store at least this often (background, also every "
                                     "`replay.save_every_episodes` live episodes, at most every 10 s); 0: "

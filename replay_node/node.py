@@ -9,7 +9,7 @@ on the **same topics with the same types** as the simulator, one recorded step p
 Robustness:
 
 * a source that disappears mid-episode (no step, not even a re-published one, for
-  ``3 * ros.resend_timeout + 1`` s, or no progress for ``ros.slot_timeout`` s) is declared lost:
+  ``ros.lost_timeout`` s, or no progress for ``ros.slot_timeout`` s) is declared lost:
   :meth:`Coordinator.source_lost` drops the partial episode (it never enters D_R or D_V) and the
   slot starts a new episode as soon as the simulator's reset service is back;
 * a reset request that gets no answer within 5 s is cancelled and retried;
@@ -98,7 +98,9 @@ class ReplayNode(Node):
         self.n = int(cfg["num_envs"])
         self.prefix = ros["slot_prefix"]
         self.resend_timeout = float(ros["resend_timeout"])
-        self.heartbeat_timeout = 3.0 * self.resend_timeout + 1.0 if self.resend_timeout > 0 else float("inf")
+        # Sources re-send an unanswered step every resend_timeout, so silence means a dead source;
+        # lost_timeout leaves room for PPO updates and a busy machine.
+        self.heartbeat_timeout = float(ros["lost_timeout"]) if self.resend_timeout > 0 else float("inf")
         self.slot_timeout = float(ros["slot_timeout"]) if float(ros["slot_timeout"]) > 0 else float("inf")
         self.save_every_s = float(ros["save_every_s"])
         self.save_every_episodes = int(cfg["replay"].get("save_every_episodes", 0))

@@ -22,7 +22,7 @@ DEMOS = REPO / "ppod_ros" / "data" / "demos" / "corridor"
 def _launch(node_procs, ros_domain, run_dir, *extra):
     return node_procs([sys.executable, "-m", "ppod_ros.cli", "launch", str(CONFIG), "--domain-id", str(ros_domain),
                        "--run-dir", str(run_dir), "--no-color", "--set", f"demo_dir={DEMOS}",
-                       "--set", "log.tensorboard=false", "--set", "ros.resend_timeout=0.5", *extra],
+                       "--set", "log.tensorboard=false", "--set", "ros.resend_timeout=0.5", "--set", "ros.lost_timeout=2.5", *extra],
                       name="launch", ros_args=False)
 
 
