@@ -239,32 +239,21 @@ class LearnerNode(Node):
             + (f", success {row['success_rate']:.2f}" if "success_rate" in row else ""))
 
     def save_checkpoint(self) -> Path:
-        import torch
+        from ppod_ros.checkpoint import save_checkpoint
 
-        if hasattr(self.learner, "save_checkpoint"):
-            return self.learner.save_checkpoint()
-        state = {"learner": self.learner.state_dict(),
-                 "rng": {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()},
-                 "history": self.history, "world": None}
-        path = self.run_dir / "checkpoint.pt"
-        tmp = path.with_suffix(".tmp")
-        torch.save(state, tmp)
-        tmp.replace(path)
-        return path
+        return save_checkpoint(self.run_dir / "checkpoint.pt", self.learner, self.history)
 
     def _resume(self) -> None:
-        import torch
+        from ppod_ros.checkpoint import load_checkpoint, set_rng_state
 
         path = self.run_dir / "checkpoint.pt"
         if not path.exists():
             self.get_logger().info(f"ros.resume: no checkpoint at {path}, starting fresh")
             return
-        state = torch.load(path, weights_only=False)
-        self.learner.load_state_dict(state["learner"])
+        state = load_checkpoint(path, self.learner)
+        set_rng_state(state["rng"])
         self.history = list(state.get("history", []))
-        # Episodes restart: in-flight steps of the previous process are dropped.
-        self.learner.pending = [None] * self.n
-        self.learner.held.clear()
+        self.learner.drop_in_flight()  # episodes restart: steps of the previous process are dropped
         self.get_logger().info(f"resumed from {path} at {self.learner.frames} frames")
 
     def _finish(self) -> None:

@@ -238,6 +238,11 @@ class Learner:
 
     on_update = None  # callback(learner) after every update (logging, checkpoints)
 
+    def drop_in_flight(self) -> None:
+        """Forget pending and held steps (after a restart, every slot begins a new episode)."""
+        self.pending = [None] * self.num_slots
+        self.held.clear()
+
     # ------------------------------------------------------------------------------------------
     def stats(self) -> dict:
         s = {"frames": self.frames, "updates": self.updates, "fps": self.fps}

@@ -26,6 +26,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from .checkpoint import load_checkpoint, save_checkpoint, set_rng_state
 from .config import ConfigError, effective_replay, load_config
 from .learner import Learner
 from .sources import Coordinator, LiveSlot, ReplaySlot
@@ -73,16 +74,6 @@ def load_demos(store, cfg: dict, log=print) -> int:
         store.add_demo(ep)
         n += 1
     return n
-
-
-def _rng_state() -> dict:
-    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
-
-
-def _set_rng_state(s: dict) -> None:
-    random.setstate(s["python"])
-    np.random.set_state(s["numpy"])
-    torch.set_rng_state(s["torch"])
 
 
 class Trainer:
@@ -260,18 +251,12 @@ class Trainer:
     # -- checkpoints ------------------------------------------------------------------------
     def save_checkpoint(self) -> Path:
         self.store.save(self.run_dir / "replay")
-        state = {"learner": self.learner.state_dict(), "rng": _rng_state(), "history": self.history, "world": None}
-        if self.gail is not None:
-            state["gail"] = self.gail.state_dict()
         try:
-            state["world"] = pickle.dumps((self.envs, self.lives, self.sources, self.coord, self.msgs))
+            world = pickle.dumps((self.envs, self.lives, self.sources, self.coord, self.msgs))
         except Exception:  # noqa: BLE001 - envs with C handles (Box2D, PyBullet) cannot be pickled
-            state["world"] = None
-        path = self.run_dir / "checkpoint.pt"
-        tmp = path.with_suffix(".tmp")
-        torch.save(state, tmp)
-        tmp.replace(path)
-        return path
+            world = None
+        extra = {"gail": self.gail.state_dict()} if self.gail is not None else {}
+        return save_checkpoint(self.run_dir / "checkpoint.pt", self.learner, self.history, world, **extra)
 
     def load_checkpoint(self) -> None:
         from .replay import ReplayStore
@@ -279,8 +264,7 @@ class Trainer:
         path = self.run_dir / "checkpoint.pt"
         if not path.exists():
             raise ConfigError(f"--resume: no checkpoint at {path}")
-        state = torch.load(path, weights_only=False)
-        self.learner.load_state_dict(state["learner"])
+        state = load_checkpoint(path, self.learner)
         self.history = list(state.get("history", []))
         if self.gail is not None and "gail" in state:
             self.gail.load_state_dict(state["gail"])
@@ -292,12 +276,9 @@ class Trainer:
             replay_cfg["seed"] = int(self.cfg["seed"])
             self.store = ReplayStore.load(self.run_dir / "replay", replay_cfg)
             self.coord = self._coordinator(int(self.cfg["seed"]) + self.learner.updates)
-            # Episodes restart: the learner drops its in-flight steps.
-            for slot in range(self.n):
-                self.learner.pending[slot] = None
-            self.learner.held.clear()
+            self.learner.drop_in_flight()  # episodes restart
             self.msgs = {}
-        _set_rng_state(state["rng"])
+        set_rng_state(state["rng"])
 
 
 def train(cfg: dict, resume: bool = False, log=print) -> dict:
