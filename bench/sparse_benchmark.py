@@ -122,11 +122,12 @@ def main() -> None:
     ap.add_argument("--level", type=float, default=0.85)
     ap.add_argument("--out", type=Path, help="default bench/results/<config name>")
     ap.add_argument("--set", dest="extra", action="append", default=[], help="extra config override for every run")
+    ap.add_argument("--summarise-only", action="store_true", help="no new runs: table, JSON and plot of the saved ones")
     args = ap.parse_args()
     out = args.out or ROOT / "bench" / "results" / Path(args.config).stem
     out.mkdir(parents=True, exist_ok=True)
     # seed-major order: an interrupted benchmark has every method at its first seeds
-    todo = [(m, s) for s in args.seeds for m in args.methods if not (out / f"{m}_s{s}.json").exists()]
+    todo = [] if args.summarise_only else [(m, s) for s in args.seeds for m in args.methods if not (out / f"{m}_s{s}.json").exists()]
     print(f"{len(todo)} runs to do, results in {out}", flush=True)
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         futs = {pool.submit(run_one, args.config, m, s, args.frames, str(out), args.extra): (m, s) for m, s in todo}
