@@ -156,6 +156,23 @@ def apply_overrides(cfg: dict, overrides: list[str] | dict | None) -> dict:
     return _merge(cfg, unflatten(flat), "override")
 
 
+def add_override_arguments(ap) -> None:
+    """The ``--set``/``--frames``/``--run-dir`` options shared by ``ppod train`` and ``ppod launch``."""
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="GROUP.KEY=VALUE",
+                    help="override a parameter, e.g. --set ppo.lr=1e-4 (repeatable)")
+    ap.add_argument("--frames", type=int, help="shortcut for --set total_frames=N")
+    ap.add_argument("--run-dir", help="shortcut for --set run_dir=DIR")
+
+
+def overrides_from_args(args) -> list[str]:
+    overrides = list(args.overrides)
+    if args.frames is not None:
+        overrides.append(f"total_frames={args.frames}")
+    if args.run_dir:
+        overrides.append(f"run_dir={args.run_dir}")
+    return overrides
+
+
 def load_config(path: str | Path | None = None, overrides: list[str] | dict | None = None) -> dict:
     """Defaults, then the file's ``/**`` section, then every node section, then ``overrides``."""
     cfg = copy.deepcopy(DEFAULTS)

@@ -282,6 +282,8 @@ def node_specs(cfg: dict) -> list[NodeSpec]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .config import add_override_arguments, overrides_from_args
+
     ap = argparse.ArgumentParser(
         prog="ppod launch",
         description="Start sim_node, replay_node and learner_node for a config file (like ros2 launch).")
@@ -289,10 +291,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--domain-id", type=int, default=None,
                     help=f"ROS_DOMAIN_ID for the stack (default: $ROS_DOMAIN_ID, else {DEFAULT_DOMAIN_ID})")
     ap.add_argument("--respawn", action="store_true", help="restart nodes that die (ros.respawn)")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="GROUP.KEY=VALUE",
-                    help="override a parameter, e.g. --set ppo.lr=1e-4 (repeatable)")
-    ap.add_argument("--frames", type=int, help="shortcut for --set total_frames=N")
-    ap.add_argument("--run-dir", help="shortcut for --set run_dir=DIR")
+    add_override_arguments(ap)
     ap.add_argument("--grace", type=float, default=10.0,
                     help="seconds between SIGINT and SIGTERM when stopping (default 10)")
     ap.add_argument("--no-color", action="store_true", help="no colours in the output")
@@ -300,11 +299,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from .config import ConfigError, load_config
 
-    overrides = list(args.overrides)
-    if args.frames is not None:
-        overrides.append(f"total_frames={args.frames}")
-    if args.run_dir:
-        overrides.append(f"run_dir={args.run_dir}")
+    overrides = overrides_from_args(args)
     try:
         cfg = load_config(args.config, overrides)
     except ConfigError as exc:

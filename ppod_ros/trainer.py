@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from .checkpoint import load_checkpoint, save_checkpoint, set_rng_state
-from .config import ConfigError, effective_replay, load_config
+from .config import ConfigError, add_override_arguments, effective_replay, load_config, overrides_from_args
 from .learner import Learner
 from .sources import Coordinator, LiveSlot, ReplaySlot
 
@@ -295,18 +295,12 @@ def train(cfg: dict, resume: bool = False, log=print) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="ppod train", description="Train in one process (no ROS) from a ros__parameters config file.")
     ap.add_argument("config", help="config/*.yaml (the same file the ROS nodes load)")
-    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="GROUP.KEY=VALUE", help="override a parameter, e.g. --set ppo.lr=1e-4 (repeatable)")
+    add_override_arguments(ap)
     ap.add_argument("--resume", action="store_true", help="continue from run_dir/checkpoint.pt")
-    ap.add_argument("--frames", type=int, help="shortcut for --set total_frames=N")
-    ap.add_argument("--run-dir", help="shortcut for --set run_dir=DIR")
     ap.add_argument("--seed", type=int, help="shortcut for --set seed=N")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar (log lines only)")
     args = ap.parse_args(argv)
-    overrides = list(args.overrides)
-    if args.frames is not None:
-        overrides.append(f"total_frames={args.frames}")
-    if args.run_dir:
-        overrides.append(f"run_dir={args.run_dir}")
+    overrides = overrides_from_args(args)
     if args.seed is not None:
         overrides.append(f"seed={args.seed}")
     if args.no_progress:
