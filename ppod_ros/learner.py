@@ -100,6 +100,7 @@ class Learner:
         self._fps_mark = (time.perf_counter(), 0)
         self.fps = 0.0
         self.reward_transform = None  # GAIL relabels rewards before returns are computed
+        self.on_update = None  # callback(learner) after every update (logging, checkpoints)
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -235,8 +236,6 @@ class Learner:
         if self.on_update is not None:
             self.on_update(self)
         return out
-
-    on_update = None  # callback(learner) after every update (logging, checkpoints)
 
     def drop_in_flight(self) -> None:
         """Forget pending and held steps (after a restart, every slot begins a new episode)."""

@@ -142,17 +142,10 @@ class Trainer:
 
     def _expert_batch(self):
         """Stacked (obs, action) pairs of every demonstration, for the GAIL discriminator."""
-        from .learner import FrameStacker
+        from .bc import demo_sequences
 
-        obs, acts = [], []
-        for ep in self.store.demos():
-            st = FrameStacker(self.learner.k)
-            o = st.reset(ep.obs[0])
-            for t in range(len(ep)):
-                obs.append(o)
-                acts.append(ep.actions[t])
-                o = st.push(ep.obs[t + 1])
-        return np.stack(obs), np.stack(acts)
+        seqs = demo_sequences(self.store.demos(), self.learner.k)
+        return np.concatenate([o for o, _ in seqs]), np.concatenate([a for _, a in seqs])
 
     # -- loop -------------------------------------------------------------------------------
     def run(self) -> dict:
