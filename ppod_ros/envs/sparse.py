@@ -11,6 +11,7 @@ ends the episode (terminated or truncated). Observations are float32 vectors. Ne
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 
@@ -101,6 +102,24 @@ _TORQUE_SCALE = 0.05  # pybullet_envs Reacher.apply_action: torque = 0.05 * clip
 _TIMESTEP = 0.0165  # pybullet_envs ReacherBulletEnv scene: timestep 0.0165, frame_skip 1, g = 0
 
 
+class _DirectClient:
+    """A headless pybullet client with its ``physicsClientId`` bound to every call.
+
+    What ``pybullet_utils.bullet_client.BulletClient`` does, without its ``options=''`` argument,
+    which makes pybullet print ``argv[0]=`` to stdout on every connect (64 lines per vector env).
+    """
+
+    def __init__(self, pybullet):
+        self._pb = pybullet
+        self._client = pybullet.connect(pybullet.DIRECT)
+
+    def __getattr__(self, name):
+        attr = getattr(self._pb, name)
+        if callable(attr) and not isinstance(attr, type):
+            attr = functools.partial(attr, physicsClientId=self._client)
+        return attr
+
+
 class SparseReacher(gym.Env):
     """PyBullet Reacher (``pybullet_data/mjcf/reacher.xml``) with a sparse reach reward.
 
@@ -135,7 +154,6 @@ class SparseReacher(gym.Env):
     def __init__(self, render_mode: str | None = None, max_steps: int = 150):
         import pybullet
         import pybullet_data
-        from pybullet_utils import bullet_client
 
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"unsupported render_mode {render_mode!r}")
@@ -145,7 +163,7 @@ class SparseReacher(gym.Env):
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(10,), dtype=np.float32)
 
         self._pb = pybullet
-        self._p = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+        self._p = _DirectClient(pybullet)
         p = self._p
         p.resetSimulation()
         p.setPhysicsEngineParameter(deterministicOverlappingPairs=1)
