@@ -50,20 +50,31 @@ def run_one(config: str, method: str, seed: int, frames: int, out: str, extra: l
     s = train(cfg, log=lambda *_: None)
     res = {"method": method, "seed": seed, "wall_s": time.perf_counter() - t0, "config": config, "overrides": overrides}
     if method == "bc":
-        res.update(final_success=s["success_rate"], curve=[[0, s["success_rate"]], [frames, s["success_rate"]]], live_curve=None)
+        res.update(final_success=s["success_rate"], final_return=s.get("mean_return"),
+                   curve=[[0, s["success_rate"]], [frames, s["success_rate"]]], live_curve=None)
     else:
         res.update(
             final_success=s["success_rate"],
+            final_return=s.get("mean_return"),
             frames=s["frames"],
             live_frames=s["live_frames"],
             curve=[[h["frames"], h["success_rate"]] for h in s["history"]],
             live_curve=[[h["live_frames"], h["success_rate"]] for h in s["history"]],
+            return_curve=[[h["frames"], h["mean_return"]] for h in s["history"]],
             fps=s["frames"] / max(res["wall_s"], 1e-9),
             final_rho=s.get("rho"),
             final_dr=s.get("dr_size"),
         )
     Path(out, f"{method}_s{seed}.json").write_text(json.dumps(res, indent=1))
     return res
+
+
+def _on_grid(grid, curve, constant: bool):
+    """A per-update curve [[frames, value], ...] on the common frame grid (NaN -> 0, 0 at frame 0)."""
+    c = np.array([[f, 0.0 if v != v else v] for f, v in curve], dtype=float)
+    if constant:
+        return np.full_like(grid, c[0, 1])
+    return np.interp(grid, np.r_[0.0, c[:, 0]], np.r_[0.0, c[:, 1]])
 
 
 def frames_to(curve, level):
@@ -81,23 +92,29 @@ def summarise(out: Path, methods, seeds, frames: int, level: float) -> dict:
 
     grid = np.linspace(0, frames, 101)
     summary = {"machine": f"{platform.machine()}, {os.cpu_count()} cores", "frames": frames, "level": level, "methods": {}}
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, (ax, ax_r) = plt.subplots(1, 2, figsize=(12, 4.2))
     for m in methods:
         runs = [json.loads(p.read_text()) for s in seeds if (p := out / f"{m}_s{s}.json").exists()]
         if not runs:
             continue
-        curves = []
-        for r in runs:
-            c = np.array([[f, 0.0 if s != s else s] for f, s in r["curve"]], dtype=float)
-            curves.append(np.interp(grid, np.r_[0.0, c[:, 0]], np.r_[0.0, c[:, 1]]) if m != "bc" else np.full_like(grid, c[0, 1]))
-        curves = np.array(curves)
-        ax.plot(grid, curves.mean(0), label=f"{m} ({len(runs)} seeds)")
-        ax.fill_between(grid, curves.min(0), curves.max(0), alpha=0.2)
+        curves = np.array([_on_grid(grid, r["curve"], m == "bc") for r in runs])
+        (line,) = ax.plot(grid, curves.mean(0), label=f"{m} ({len(runs)} seeds)")
+        ax.fill_between(grid, curves.min(0), curves.max(0), alpha=0.2, color=line.get_color())
+        if m == "bc" and all(r.get("final_return") is not None for r in runs):
+            rets = np.array([np.full_like(grid, r["final_return"]) for r in runs])
+        elif all(r.get("return_curve") for r in runs):
+            rets = np.array([_on_grid(grid, r["return_curve"], False) for r in runs])
+        else:  # runs saved before return curves were recorded
+            rets = None
+        if rets is not None:
+            ax_r.plot(grid, rets.mean(0), color=line.get_color(), label=f"{m} ({len(runs)} seeds)")
+            ax_r.fill_between(grid, rets.min(0), rets.max(0), alpha=0.2, color=line.get_color())
         hits = [frames_to(r["curve"], level) if m != "bc" else (0 if r["final_success"] >= level else None) for r in runs]
         summary["methods"][m] = {
             "seeds": [r["seed"] for r in runs],
             "final_success": [r["final_success"] for r in runs],
             f"frames_to_{level}": hits,
+            "final_return": [r.get("final_return") for r in runs],
             "fps": [r.get("fps") for r in runs],
             "wall_s": [r["wall_s"] for r in runs],
         }
@@ -106,6 +123,9 @@ def summarise(out: Path, methods, seeds, frames: int, level: float) -> dict:
     ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left", fontsize=8)
+    ax_r.set_xlabel("frames (learner steps, replayed included)")
+    ax_r.set_ylabel("return (last 100 live episodes)")
+    ax_r.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(out / "success.png", dpi=120)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -139,11 +159,12 @@ def main() -> None:
             except Exception as exc:  # noqa: BLE001 - report and go on with the other runs
                 print(f"{m} seed {s} failed: {exc!r}", flush=True)
     summary = summarise(out, args.methods, args.seeds, args.frames, args.level)
-    print(f"\n| method | seeds | final success (per seed) | frames to {args.level} (per seed) |\n|---|---|---|---|")
+    print(f"\n| method | seeds | final success (per seed) | final return (per seed) | frames to {args.level} (per seed) |\n|---|---|---|---|---|")
     for m, r in summary["methods"].items():
         fs = ", ".join(f"{x:.2f}" for x in r["final_success"])
+        fr = ", ".join("-" if x is None else f"{x:.2f}" for x in r["final_return"])
         ft = ", ".join("not reached" if x is None else f"{x / 1e6:.2f} M" for x in r[f"frames_to_{args.level}"])
-        print(f"| {m} | {len(r['seeds'])} | {fs} | {ft} |")
+        print(f"| {m} | {len(r['seeds'])} | {fs} | {fr} | {ft} |")
 
 
 if __name__ == "__main__":
