@@ -5,9 +5,12 @@
     ppod demos make one_box_easy_mini              # arena demos come from the scripted tele-operator
     ppod demos info DIR_OR_BAG                     # one line per episode: length, return, success, task
     ppod demos check DIR_OR_BAG [--task NAME]      # exit 1 if any bag is invalid (names file and problem)
+    ppod demos record --config CFG --out DIR [--teleop keyboard|scripted|none] [--n N]
+                                                   # tele-operate a realtime sim_node over ROS, one bag per episode
 
 Demos of the vector tasks come from scripted controllers (gymnasium's LunarLander heuristic, an
-inverse-kinematics controller for Reacher); only successful episodes are kept.
+inverse-kinematics controller for Reacher); only successful episodes are kept. ``record`` is the
+capture path a human uses (:mod:`ppod_ros.capture`).
 """
 
 from __future__ import annotations
@@ -74,8 +77,15 @@ def main(argv: list[str] | None = None) -> int:
         p = sub.add_parser(name, help=helptext)
         p.add_argument("target", type=Path)
         p.add_argument("--task", help="also require this task name in the metadata")
+    from .capture import add_record_parser
+
+    add_record_parser(sub)
     args = ap.parse_args(argv)
 
+    if args.cmd == "record":
+        from .capture import main as record_main
+
+        return record_main(args)
     if args.cmd == "make":
         if args.task in SCRIPTED:
             make_scripted_demos(args.task, args.n, args.out, args.seed)

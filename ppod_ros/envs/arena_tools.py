@@ -360,6 +360,9 @@ def trajectory(task: str, demo=None, seed: int | None = None, out=None) -> Path:
     spec = arena_spec(base, reduced)
     if seed is None:
         ep, _ = _load_demo(name, demo)
+        if ep.meta.get("seed") is None:
+            raise ValueError(f"{name}: the demonstration has no reset seed in its metadata, so it cannot be "
+                             "replayed (a tele-op capture after the simulator's first episode); pass --seed")
         states = replay_states(name, ep.actions[:, 0], ep.meta["seed"], ep.meta.get("frame_skip", 2))
         label = f"demonstration (seed {ep.meta['seed']}, {len(ep)} steps)"
     else:
