@@ -107,18 +107,18 @@ class ServiceSpec:
 TOPICS: dict[str, TopicSpec] = {t.key: t for t in (
     TopicSpec(
         "image", "camera/image_raw", "sensor_msgs/msg/Image", "training",
-        ("sim_node", "replay_node"), ("learner_node", "replay_node"),
+        ("sim_node", "replay_node"), ("learner_node", "replay_node", "`ppod demos record`"),
         "observation s_t of camera tasks",
         "`rgb8`, H x W x 3, `header.stamp.sec` = episode uid, `header.stamp.nanosec` = t, "
         "`header.frame_id` = `camera`"),
     TopicSpec(
         "state", "state", "std_msgs/msg/Float64MultiArray", "training",
-        ("sim_node", "replay_node"), ("learner_node", "replay_node"),
+        ("sim_node", "replay_node"), ("learner_node", "replay_node", "`ppod demos record`"),
         "observation s_t of vector-state tasks",
         "`data` = [episode_uid, t, obs_0, ..., obs_{D-1}], empty layout"),
     TopicSpec(
         "step", "step", "std_msgs/msg/Float64MultiArray", "training",
-        ("sim_node", "replay_node"), ("learner_node", "replay_node"),
+        ("sim_node", "replay_node"), ("learner_node", "replay_node", "`ppod demos record`"),
         "step record of s_t: what led there",
         "`data` = [episode_uid, t, reward r_t, terminated, truncated, behaviour_logp, "
         "a_{t-1}...]; flags 0/1; no action values at t = 0; replays report logp 0"),
@@ -129,7 +129,7 @@ TOPICS: dict[str, TopicSpec] = {t.key: t for t in (
         "`data` = [episode_uid, t, logp, value V(s_t), a_t...]; discrete: one value, the index"),
     TopicSpec(
         "cmd_vel", "cmd_vel", "geometry_msgs/msg/Twist", "teleop",
-        ("tele-operator",), ("sim_node",),
+        ("`ppod demos record`", "any tele-operator"), ("sim_node",),
         "tele-op velocity command (sim_node mode `realtime`)",
         "`linear.x` forward/backward, `angular.z` left (+) / right (-), "
         "mapped by `ppod_ros.envs.teleop.twist_to_action`"),
@@ -147,7 +147,7 @@ TOPICS: dict[str, TopicSpec] = {t.key: t for t in (
 
 SERVICES: dict[str, ServiceSpec] = {s.key: s for s in (
     ServiceSpec(
-        "reset", "reset", "std_srvs/srv/Trigger", ("sim_node",), ("replay_node",),
+        "reset", "reset", "std_srvs/srv/Trigger", ("sim_node",), ("replay_node", "`ppod demos record`"),
         "start a live episode in the slot (reset the env, publish s_0); `message` = the episode "
         "uid, `success` false if the slot cannot start one"),
 )}
