@@ -242,6 +242,8 @@ class CaptureNode:
         self.pairer = rc.StepPairer()
         self.uid: int | None = None
         self.last_t = -1
+        self.last_heard = 0.0
+        self.reset_at = 0.0
         self.stash: list[StepMsg] = []
         self.state = "waiting_sim"  # -> resetting -> recording -> (pause) -> resetting ...
         self.next_reset_at = 0.0
@@ -277,8 +279,9 @@ class CaptureNode:
         if self.state != "recording" or step.episode != self.uid:
             return  # another episode (an earlier one re-sent, or not started by this recorder)
         if step.t <= self.last_t:
-            return  # a re-sent step
+            return  # a re-sent step (a lockstep simulator re-sends an unanswered one): no progress
         self.last_t = step.t
+        self.last_heard = time.monotonic()
         if self.shadow is not None:
             try:
                 twist = self.shadow.on_step(step)
@@ -315,6 +318,7 @@ class CaptureNode:
     def _reset(self) -> None:
         self.state = "resetting"
         self.stash = []
+        self.reset_at = time.monotonic()
         fut = self.reset_cli.call_async(self.Trigger.Request())
         fut.add_done_callback(self._on_reset_done)
 
@@ -331,6 +335,7 @@ class CaptureNode:
         self.writer.abort()
         self.state = "recording"
         self.last_t = -1
+        self.last_heard = time.monotonic()
         self.log(f"episode {self.writer.finished + 1} started (uid {self.uid})")
         stashed, self.stash = self.stash, []
         for step in sorted((m for m in stashed if m.episode == self.uid), key=lambda m: m.t):
@@ -357,8 +362,9 @@ class CaptureNode:
         return len(self.writer.kept) >= self.n or self.quit or self.error is not None
 
     def run(self, timeout: float = 0.0) -> int:
-        """Spin until ``n`` episodes are kept (0), an error (1), or ``timeout`` s without the
-        simulator's reset service (2); ``timeout`` 0 waits forever."""
+        """Spin until ``n`` episodes are kept (0), an error (1: also ``timeout`` s without a step
+        in a running episode), or ``timeout`` s without the simulator's reset service (2);
+        ``timeout`` 0 waits forever."""
         t0 = time.monotonic()
         self.log(f"waiting for {self.reset_name} ...")
         while not self.finished:
@@ -368,6 +374,13 @@ class CaptureNode:
                 self.log(f"no simulator answers {self.reset_name} after {timeout:.0f} s "
                          "(is sim_node running with ros.mode realtime, on this ROS_DOMAIN_ID?)")
                 return 2
+            if timeout > 0 and self.state == "recording" and time.monotonic() - self.last_heard > timeout:
+                self.error = (f"no step from the simulator for {timeout:.0f} s in episode {self.uid} "
+                              "(is sim_node in ros.mode realtime?): the partial episode is dropped")
+            if timeout > 0 and self.state == "resetting" and time.monotonic() - self.reset_at > timeout:
+                self.error = f"{self.reset_name} did not answer within {timeout:.0f} s"
+        if self.dropped:
+            self.log(f"{len(self.dropped)} malformed message(s) dropped, the last: {self.dropped[-1]}")
         if self.error is not None:
             self.log(f"error: {self.error}")
             return 1

@@ -166,3 +166,16 @@ def test_record_without_a_simulator_gives_up_with_a_message(ros_env, ros_domain,
                        env=ros_env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "no simulator answers env0/reset" in r.stdout
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.ros
+def test_record_against_a_lockstep_sim_stops_with_a_hint(node_procs, ros_env, ros_domain, tmp_path):
+    """A simulator in lockstep mode publishes s_0 and then waits for an action that never comes."""
+    node_procs("sim_node.main", "-p", "env_id:=ppod_ros/Corridor-v0", "-p", "num_envs:=1")
+    r = subprocess.run([sys.executable, "-m", "ppod_ros.cli", "demos", "record", "--config",
+                        str(ROOT / "config" / "test_corridor.yaml"), "--out", str(tmp_path / "out"), "--teleop", "none",
+                        "--timeout", "3", "--domain-id", str(ros_domain)],
+                       env=ros_env, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1, f"{r.stdout}\n{r.stderr}"
+    assert "episode 1 started" in r.stdout and "is sim_node in ros.mode realtime?" in r.stdout
+    assert not (tmp_path / "out").exists()
