@@ -193,26 +193,18 @@ class ShadowTeleop:
 
 # --- ROS ---------------------------------------------------------------------------------------
 class CaptureNode:
-    """The rclpy side: reset client, paired subscriptions, ``cmd_vel`` publisher (own context)."""
+    """The rclpy side: reset client, paired subscriptions, ``cmd_vel`` publisher, on a
+    :class:`ppod_ros.topic_tools.CliSession` (own context) with a visible node ``demo_recorder``."""
 
     def __init__(self, cfg: dict, writer: DemoWriter, *, slot: int = 0, teleop: str = "none",
                  n: int = 1, domain_id: int | None = None, pause: float = 1.0, log=print,
                  speed: float = 1.0, turn: float = 1.0):
-        from .rosenv import apply_ros_defaults, effective_domain_id, env_spaces
-
-        apply_ros_defaults(domain_id)
-        import rclpy
-        from geometry_msgs.msg import Twist
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.signals import SignalHandlerOptions
-        from std_msgs.msg import Float64MultiArray
-        from std_srvs.srv import Trigger
-
         from . import ros_convert as rc
+        from .rosenv import env_spaces
+        from .topic_tools import CliSession
         from .topics import qos, slot_topic
 
-        self.rc, self.Twist, self.Trigger = rc, Twist, Trigger
+        self.rc = rc
         self.writer, self.slot, self.n, self.pause, self.log = writer, int(slot), int(n), float(pause), log
         self.speed, self.turn = float(speed), float(turn)
         obs_space, action_space = env_spaces(cfg)
@@ -223,13 +215,14 @@ class CaptureNode:
         self.keyboard = _Keyboard() if teleop == "keyboard" else None
         self.twist = (0.0, 0.0)
 
-        self.rclpy = rclpy
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=effective_domain_id(),
-                   signal_handler_options=SignalHandlerOptions.NO)
-        self.node = rclpy.create_node("demo_recorder", context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
+        # the ROS defaults (LOCALHOST discovery unless the user set it) apply before rclpy starts
+        self.session = CliSession(domain_id, node_name="demo_recorder")
+        from geometry_msgs.msg import Twist
+        from std_msgs.msg import Float64MultiArray
+        from std_srvs.srv import Trigger
+
+        self.Twist, self.Trigger = Twist, Trigger
+        self.node = self.session.node
         prefix = cfg["ros"]["slot_prefix"]
         train_qos = qos("training")
         self.node.create_subscription(self.codec.msg_type, slot_topic(prefix, slot, self.codec.kind),
@@ -368,7 +361,7 @@ class CaptureNode:
         t0 = time.monotonic()
         self.log(f"waiting for {self.reset_name} ...")
         while not self.finished:
-            self.executor.spin_once(timeout_sec=0.05)
+            self.session.spin(0.05)
             self.tick()
             if timeout > 0 and self.state == "waiting_sim" and time.monotonic() - t0 > timeout:
                 self.log(f"no simulator answers {self.reset_name} after {timeout:.0f} s "
@@ -393,9 +386,7 @@ class CaptureNode:
             self.keyboard.close()
         if self.shadow is not None:
             self.shadow.close()
-        self.executor.shutdown()
-        self.node.destroy_node()
-        self.rclpy.try_shutdown(context=self.context)
+        self.session.close()
 
 
 KEYBOARD_HELP = """keyboard tele-op (teleop_twist_keyboard layout), the command holds until the next key:

@@ -37,10 +37,10 @@ BUILTIN_TOPICS = ("/parameter_events", "/rosout")
 
 
 # --- session ------------------------------------------------------------------------------------
-class _Session:
-    """rclpy context + a hidden node, with graph waits."""
+class CliSession:
+    """rclpy context + a node (hidden by default), with graph waits."""
 
-    def __init__(self, domain_id: int | None):
+    def __init__(self, domain_id: int | None, node_name: str | None = None):
         from .rosenv import apply_ros_defaults, effective_domain_id
 
         apply_ros_defaults(domain_id)
@@ -53,9 +53,11 @@ class _Session:
         self.context = Context()
         rclpy.init(context=self.context, domain_id=effective_domain_id(),
                    signal_handler_options=SignalHandlerOptions.NO)
-        # hidden name (leading underscore), like ros2cli's own node
-        self.node = rclpy.create_node(f"_ppod_cli_{os.getpid()}", context=self.context,
-                                      start_parameter_services=False, enable_rosout=False)
+        if node_name is None:  # hidden name (leading underscore), like ros2cli's own node
+            self.node = rclpy.create_node(f"_ppod_cli_{os.getpid()}", context=self.context,
+                                          start_parameter_services=False, enable_rosout=False)
+        else:
+            self.node = rclpy.create_node(node_name, context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
 
@@ -216,19 +218,19 @@ def get_field(msg, path: str):
 
 
 # --- topic commands -------------------------------------------------------------------------------
-def _topic_types(session: _Session, name: str) -> list[str]:
+def _topic_types(session: CliSession, name: str) -> list[str]:
     for n, types in session.node.get_topic_names_and_types():
         if n == name:
             return list(types)
     return []
 
 
-def _wait_for_publisher(session: _Session, name: str, timeout: float):
+def _wait_for_publisher(session: CliSession, name: str, timeout: float):
     return session.wait_for(lambda: session.node.get_publishers_info_by_topic(name), timeout)
 
 
 def cmd_list(args) -> int:
-    s = _Session(args.domain_id)
+    s = CliSession(args.domain_id)
     try:
         own = set(BUILTIN_TOPICS)
 
@@ -248,7 +250,7 @@ def cmd_list(args) -> int:
 
 
 def cmd_info(args) -> int:
-    s = _Session(args.domain_id)
+    s = CliSession(args.domain_id)
     name = _abs(args.topic_name)
     try:
         found = s.wait_for(lambda: _topic_types(s, name), args.timeout)
@@ -298,7 +300,7 @@ def _compatible_qos(pubs, depth: int = 10):
     return QoSProfile(reliability=rel, durability=dur, history=HistoryPolicy.KEEP_LAST, depth=depth)
 
 
-def _resolve_type(s: _Session, name: str, given: str | None, timeout: float):
+def _resolve_type(s: CliSession, name: str, given: str | None, timeout: float):
     from .topics import msg_class
 
     if given:
@@ -313,7 +315,7 @@ def _resolve_type(s: _Session, name: str, given: str | None, timeout: float):
 
 
 def cmd_echo(args) -> int:
-    s = _Session(args.domain_id)
+    s = CliSession(args.domain_id)
     name = _abs(args.topic_name)
     try:
         try:
@@ -364,7 +366,7 @@ def hz_stats(stamps) -> tuple[float, float, float, float] | None:
 
 
 def cmd_hz(args) -> int:
-    s = _Session(args.domain_id)
+    s = CliSession(args.domain_id)
     name = _abs(args.topic_name)
     try:
         try:
@@ -449,7 +451,7 @@ def topic_main(argv: list[str] | None = None) -> int:
 
 # --- node commands -------------------------------------------------------------------------------
 def cmd_node_list(args) -> int:
-    s = _Session(args.domain_id)
+    s = CliSession(args.domain_id)
     try:
         me = s.node.get_fully_qualified_name()
 
