@@ -210,7 +210,6 @@ class CaptureNode:
         obs_space, action_space = env_spaces(cfg)
         self.codec = rc.ObsCodec.from_space(obs_space)
         self.action_spec = rc.ActionSpec.from_space(action_space)
-        self.teleop = teleop
         self.shadow = ShadowTeleop(cfg, slot) if teleop == "scripted" else None
         self.keyboard = _Keyboard() if teleop == "keyboard" else None
         self.twist = (0.0, 0.0)
@@ -242,14 +241,14 @@ class CaptureNode:
         self.next_reset_at = 0.0
         self.error: str | None = None
         self.quit = False
-        self.dropped: list[str] = []
+        self.n_dropped, self.last_dropped = 0, ""  # malformed messages
 
     # -- stream --
     def _on_obs(self, msg) -> None:
         try:
             uid, t, obs = self.codec.decode(msg)
         except self.rc.MessageError as exc:
-            self.dropped.append(exc.detail)
+            self._drop(exc.detail)
             return
         step = self.pairer.add_obs(self.slot, uid, t, obs)
         if step is not None:
@@ -259,11 +258,15 @@ class CaptureNode:
         try:
             rec = self.rc.decode_step(msg, self.action_spec)
         except self.rc.MessageError as exc:
-            self.dropped.append(exc.detail)
+            self._drop(exc.detail)
             return
         step = self.pairer.add_record(self.slot, rec)
         if step is not None:
             self._on_step(step)
+
+    def _drop(self, detail: str) -> None:
+        self.n_dropped += 1
+        self.last_dropped = detail
 
     def _on_step(self, step: StepMsg) -> None:
         if self.state == "resetting":
@@ -372,8 +375,8 @@ class CaptureNode:
                               "(is sim_node in ros.mode realtime?): the partial episode is dropped")
             if timeout > 0 and self.state == "resetting" and time.monotonic() - self.reset_at > timeout:
                 self.error = f"{self.reset_name} did not answer within {timeout:.0f} s"
-        if self.dropped:
-            self.log(f"{len(self.dropped)} malformed message(s) dropped, the last: {self.dropped[-1]}")
+        if self.n_dropped:
+            self.log(f"{self.n_dropped} malformed message(s) dropped, the last: {self.last_dropped}")
         if self.error is not None:
             self.log(f"error: {self.error}")
             return 1
