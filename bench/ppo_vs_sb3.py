@@ -41,7 +41,7 @@ def evaluate(policy_fn, episodes: int, seed: int) -> float:
 
 
 def run_ours(steps: int, seed: int) -> dict:
-    from ppod_ros.config import load_config
+    from ppod_ros.core.config import load_config
     from ppod_ros.trainer import Trainer
 
     cfg = load_config(ROOT / "config" / "lunar_lander.yaml", [f"total_frames={steps}", f"seed={seed}", f"run_dir=runs/bench_ours_{seed}", "log.progress=false", "log.tensorboard=false", "log.checkpoint_every=0"])

@@ -45,7 +45,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from ppod_ros.rosenv import apply_ros_defaults, ros_environment  # noqa: E402
+from ppod_ros.ros.environment import apply_ros_defaults, ros_environment  # noqa: E402
 
 
 def _children_cpu() -> float:
@@ -72,9 +72,9 @@ def training(args, env: dict, tmp: Path) -> dict:
         common += ["--set", s]
     out = {}
     runs = {
-        "in_process": [sys.executable, "-m", "ppod_ros.cli", "train", args.config, "--run-dir", str(tmp / "inproc"),
+        "in_process": [sys.executable, "-m", "ppod_ros.tools.cli", "train", args.config, "--run-dir", str(tmp / "inproc"),
                        "--no-progress", *common],
-        "ros": [sys.executable, "-m", "ppod_ros.cli", "launch", args.config, "--run-dir", str(tmp / "ros"),
+        "ros": [sys.executable, "-m", "ppod_ros.tools.cli", "launch", args.config, "--run-dir", str(tmp / "ros"),
                 "--domain-id", str(args.domain_id), "--no-color", *common],
     }
     for name, cmd in runs.items():
@@ -111,11 +111,11 @@ def pingpong(args, env: dict, tmp: Path) -> dict:
     from std_msgs.msg import Float64MultiArray
     from std_srvs.srv import Trigger
 
-    from ppod_ros import ros_convert as rc
-    from ppod_ros.protocol import ActionMsg
-    from ppod_ros.rosenv import env_spaces, make_executor
-    from ppod_ros.topics import qos, quiet_events, slot_topic
-    from ppod_ros.config import load_config
+    from ppod_ros.ros import codecs as rc
+    from ppod_ros.core.protocol import ActionMsg
+    from ppod_ros.ros.environment import env_spaces, make_executor
+    from ppod_ros.ros.topics import qos, quiet_events, slot_topic
+    from ppod_ros.core.config import load_config
 
     cfg = load_config(args.config, args.overrides)
     obs_space, action_space = env_spaces(cfg)

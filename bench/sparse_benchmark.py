@@ -41,7 +41,7 @@ METHODS = {
 
 
 def run_one(config: str, method: str, seed: int, frames: int, out: str, extra: list[str]) -> dict:
-    from ppod_ros.config import load_config
+    from ppod_ros.core.config import load_config
     from ppod_ros.trainer import train
 
     overrides = METHODS[method] + [f"seed={seed}", f"total_frames={frames}", f"run_dir={out}/runs/{method}_s{seed}", "log.progress=false", "log.checkpoint_every=0", *extra]

@@ -1,2 +1,2 @@
 """``learner_node``: the policy, rollout storage and PPO(+D) update behind the step topics.
-A thin ROS 2 adapter around :class:`ppod_ros.learner.Learner`; see docs/ros.md."""
+A thin ROS 2 adapter around :class:`ppod_ros.algo.learner.Learner`; see docs/ros.md."""

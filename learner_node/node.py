@@ -1,5 +1,5 @@
 """The learner node: pairs each slot's observation and step record by ``(episode, t)``, answers
-them in batches with :meth:`ppod_ros.learner.Learner.act`, publishes the actions, trains.
+them in batches with :meth:`ppod_ros.algo.learner.Learner.act`, publishes the actions, trains.
 
 It subscribes the same per-slot topics whatever the source (live sim or replay): nothing here
 knows, or could know, where a step came from.
@@ -26,9 +26,9 @@ from pathlib import Path
 import numpy as np
 from rclpy.node import Node
 
-from ppod_ros import ros_convert as rc
-from ppod_ros.rosenv import LogOnce, declare_config, diagnostic_status, env_spaces, shutdown_logger
-from ppod_ros.topics import qos, quiet_events, slot_topic
+from ppod_ros.ros import codecs as rc
+from ppod_ros.ros.environment import LogOnce, declare_config, diagnostic_status, env_spaces, shutdown_logger
+from ppod_ros.ros.topics import qos, quiet_events, slot_topic
 
 
 class LearnerNode(Node):
@@ -38,7 +38,7 @@ class LearnerNode(Node):
         from diagnostic_msgs.msg import DiagnosticArray
         from std_msgs.msg import Float64MultiArray
 
-        from ppod_ros.learner import Learner
+        from ppod_ros.algo.learner import Learner
 
         self.cfg = cfg = declare_config(self)
         ros = cfg["ros"]
@@ -239,12 +239,12 @@ class LearnerNode(Node):
             + (f", success {row['success_rate']:.2f}" if "success_rate" in row else ""))
 
     def save_checkpoint(self) -> Path:
-        from ppod_ros.checkpoint import save_checkpoint
+        from ppod_ros.algo.checkpoint import save_checkpoint
 
         return save_checkpoint(self.run_dir / "checkpoint.pt", self.learner, self.history)
 
     def _resume(self) -> None:
-        from ppod_ros.checkpoint import load_checkpoint, set_rng_state
+        from ppod_ros.algo.checkpoint import load_checkpoint, set_rng_state
 
         path = self.run_dir / "checkpoint.pt"
         if not path.exists():

@@ -26,10 +26,10 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from .checkpoint import load_checkpoint, save_checkpoint, set_rng_state
-from .config import ConfigError, add_override_arguments, effective_replay, load_config, overrides_from_args
-from .learner import Learner
-from .sources import Coordinator, LiveSlot, ReplaySlot
+from ppod_ros.algo.checkpoint import load_checkpoint, save_checkpoint, set_rng_state
+from ppod_ros.core.config import ConfigError, add_override_arguments, effective_replay, load_config, overrides_from_args
+from ppod_ros.algo.learner import Learner
+from ppod_ros.algo.sources import Coordinator, LiveSlot, ReplaySlot
 
 
 def seed_everything(seed: int) -> None:
@@ -56,7 +56,7 @@ def make_env(cfg: dict):
 
 def load_demos(store, cfg: dict, log=print) -> int:
     """Load every bag in ``demo_dir`` into D_R; returns how many were loaded."""
-    from .episode import EpisodeFileError, read_episode
+    from ppod_ros.core.episode import EpisodeFileError, read_episode
 
     demo_dir = cfg.get("demo_dir") or ""
     if not demo_dir:
@@ -78,7 +78,7 @@ def load_demos(store, cfg: dict, log=print) -> int:
 
 class Trainer:
     def __init__(self, cfg: dict, log=print):
-        from .replay import ReplayStore
+        from ppod_ros.algo.replay import ReplayStore
 
         self.cfg = cfg
         self.log = log
@@ -107,7 +107,7 @@ class Trainer:
         self._progress = None
         self.gail = None
         if cfg["algo"] == "gail":
-            from .gail import Discriminator
+            from ppod_ros.algo.gail import Discriminator
 
             if not self.store.stats().get("dr_size", self.n_demos):
                 raise ConfigError("algo gail needs demonstrations (demo_dir)")
@@ -118,7 +118,7 @@ class Trainer:
     def _gail_rewards(self, storage) -> None:
         """GAIL: fit the discriminator on expert vs. this rollout's (s, a), then let its reward
         -log(1 - D(s, a)) replace the env reward in the rollout before returns are computed."""
-        from .gail import relabel_rewards
+        from ppod_ros.algo.gail import relabel_rewards
 
         g = self.cfg["gail"]
         T, N = storage.num_steps, storage.num_envs
@@ -142,7 +142,7 @@ class Trainer:
 
     def _expert_batch(self):
         """Stacked (obs, action) pairs of every demonstration, for the GAIL discriminator."""
-        from .bc import demo_sequences
+        from ppod_ros.algo.bc import demo_sequences
 
         seqs = demo_sequences(self.store.demos(), self.learner.k)
         return np.concatenate([o for o, _ in seqs]), np.concatenate([a for _, a in seqs])
@@ -252,7 +252,7 @@ class Trainer:
         return save_checkpoint(self.run_dir / "checkpoint.pt", self.learner, self.history, world, **extra)
 
     def load_checkpoint(self) -> None:
-        from .replay import ReplayStore
+        from ppod_ros.algo.replay import ReplayStore
 
         path = self.run_dir / "checkpoint.pt"
         if not path.exists():
@@ -276,7 +276,7 @@ class Trainer:
 
 def train(cfg: dict, resume: bool = False, log=print) -> dict:
     if cfg["algo"] == "bc":
-        from .bc import train_bc
+        from ppod_ros.algo.bc import train_bc
 
         return train_bc(cfg, log=log)
     trainer = Trainer(cfg, log=log)

@@ -1,6 +1,6 @@
 """The replay node: the central D_R / D_V and the episode schedule (one copy, persisted).
 
-For every slot and every new episode it asks the :class:`~ppod_ros.sources.Coordinator` for the
+For every slot and every new episode it asks the :class:`~ppod_ros.algo.sources.Coordinator` for the
 source. A live episode is started through the simulator's ``<slot>/reset`` service and recorded
 from the slot's step, observation and action topics; a replayed one is served by this node itself
 on the **same topics with the same types** as the simulator, one recorded step per learner action
@@ -27,9 +27,9 @@ from pathlib import Path
 
 from rclpy.node import Node
 
-from ppod_ros import ros_convert as rc
-from ppod_ros.rosenv import LogOnce, declare_config, diagnostic_status, env_spaces, shutdown_logger
-from ppod_ros.topics import qos, quiet_events, slot_topic
+from ppod_ros.ros import codecs as rc
+from ppod_ros.ros.environment import LogOnce, declare_config, diagnostic_status, env_spaces, shutdown_logger
+from ppod_ros.ros.topics import qos, quiet_events, slot_topic
 
 RESET_TIMEOUT = 5.0
 
@@ -89,9 +89,9 @@ class ReplayNode(Node):
         from std_msgs.msg import Float64MultiArray
         from std_srvs.srv import Trigger
 
-        from ppod_ros.config import effective_replay
-        from ppod_ros.replay import ReplayStore
-        from ppod_ros.sources import Coordinator
+        from ppod_ros.core.config import effective_replay
+        from ppod_ros.algo.replay import ReplayStore
+        from ppod_ros.algo.sources import Coordinator
 
         self.cfg = cfg = declare_config(self)
         ros = cfg["ros"]
@@ -167,7 +167,7 @@ class ReplayNode(Node):
 
     # -- demonstrations -----------------------------------------------------------------------
     def _load_demos(self) -> int:
-        from ppod_ros.episode import EpisodeFileError, read_episode
+        from ppod_ros.core.episode import EpisodeFileError, read_episode
 
         demo_dir = self.cfg.get("demo_dir") or ""
         if not demo_dir:
@@ -197,7 +197,7 @@ class ReplayNode(Node):
 
     # -- episode starts -----------------------------------------------------------------------
     def _begin(self, k: int) -> None:
-        from ppod_ros.sources import ReplaySlot
+        from ppod_ros.algo.sources import ReplaySlot
 
         s = self.slots[k]
         d = self.coord.next_source(k)

@@ -6,7 +6,7 @@ import sys
 
 
 def main(args: list[str] | None = None) -> int:
-    from ppod_ros.rosenv import run_node
+    from ppod_ros.ros.environment import run_node
 
     def factory():
         from .node import SimNode

@@ -23,11 +23,11 @@ import time
 import numpy as np
 from rclpy.node import Node
 
-from ppod_ros import ros_convert as rc
-from ppod_ros.protocol import ActionMsg
-from ppod_ros.rosenv import LogOnce, declare_config, diagnostic_status, make_env
-from ppod_ros.sources import InvalidAction, LiveSlot, StepError
-from ppod_ros.topics import qos, quiet_events, slot_topic
+from ppod_ros.ros import codecs as rc
+from ppod_ros.core.protocol import ActionMsg
+from ppod_ros.ros.environment import LogOnce, declare_config, diagnostic_status, make_env
+from ppod_ros.algo.sources import InvalidAction, LiveSlot, StepError
+from ppod_ros.ros.topics import qos, quiet_events, slot_topic
 
 
 class _Slot:

@@ -47,7 +47,7 @@ def ros_domain(request):
 @pytest.fixture
 def ros_env(ros_domain, monkeypatch):
     """Environment for node processes (and this process) on the test's domain; cleans shm after."""
-    from ppod_ros.rosenv import cleanup_shm, ros_environment, shm_files
+    from ppod_ros.ros.environment import cleanup_shm, ros_environment, shm_files
 
     before = shm_files()
     env = ros_environment(domain_id=ros_domain)

@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ppod_ros.capture import KEY_BINDINGS, DemoWriter, ShadowTeleop, key_to_twist
-from ppod_ros.config import load_config
-from ppod_ros.episode import read_episode
-from ppod_ros.protocol import ActionMsg
-from ppod_ros.sources import LiveSlot
+from ppod_ros.tools.capture import KEY_BINDINGS, DemoWriter, ShadowTeleop, key_to_twist
+from ppod_ros.core.config import load_config
+from ppod_ros.core.episode import read_episode
+from ppod_ros.core.protocol import ActionMsg
+from ppod_ros.algo.sources import LiveSlot
 
 ROOT = Path(__file__).resolve().parents[1]
 MINI = str(ROOT / "config" / "one_box_easy_mini.yaml")
@@ -79,7 +79,7 @@ def _drive(cfg, shadow, slot_seed):
     """A stand-in simulator (LiveSlot on its own env) driven by the shadow's twists, as sim_node's
     realtime mode would be with no missed deadline."""
     from ppod_ros.envs.teleop import twist_to_action
-    from ppod_ros.rosenv import make_env
+    from ppod_ros.ros.environment import make_env
 
     env = make_env(cfg)
     slot = LiveSlot(env, seed=slot_seed)
@@ -116,7 +116,7 @@ def test_shadow_teleop_reproduces_the_shipped_demo_and_detects_a_different_sim()
 
 def test_record_refuses_bad_arguments(tmp_path):
     def run(*args):
-        return subprocess.run([sys.executable, "-m", "ppod_ros.cli", "demos", "record", *args],
+        return subprocess.run([sys.executable, "-m", "ppod_ros.tools.cli", "demos", "record", *args],
                               capture_output=True, text=True, timeout=120)
 
     r = run("--config", str(ROOT / "config" / "sparse_lunar_lander.yaml"), "--out", str(tmp_path), "--teleop", "scripted")
@@ -134,12 +134,12 @@ def test_record_over_ros_with_the_scripted_teleop(node_procs, ros_env, ros_domai
     successful demonstrations, valid bags, and the recorded actions replayed in-process from the
     recorded seed give the recorded observations."""
     pytest.importorskip("pybullet")
-    from ppod_ros.rosenv import make_env
+    from ppod_ros.ros.environment import make_env
 
     sim = node_procs("sim_node.main", "--params-file", MINI, "-p", "num_envs:=1",
                      "-p", "ros.mode:=realtime", "-p", "ros.rate_hz:=10.0")
     out = tmp_path / "captured"
-    r = subprocess.run([sys.executable, "-m", "ppod_ros.cli", "demos", "record", "--config", MINI,
+    r = subprocess.run([sys.executable, "-m", "ppod_ros.tools.cli", "demos", "record", "--config", MINI,
                         "--out", str(out), "--teleop", "scripted", "--n", "2", "--pause", "0.2", "--timeout", "60",
                         "--domain-id", str(ros_domain)], env=ros_env, capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, f"{r.stdout}\n{r.stderr}\n{sim.output()}"
@@ -161,7 +161,7 @@ def test_record_over_ros_with_the_scripted_teleop(node_procs, ros_env, ros_domai
 
 @pytest.mark.ros
 def test_record_without_a_simulator_gives_up_with_a_message(ros_env, ros_domain, tmp_path):
-    r = subprocess.run([sys.executable, "-m", "ppod_ros.cli", "demos", "record", "--config", MINI,
+    r = subprocess.run([sys.executable, "-m", "ppod_ros.tools.cli", "demos", "record", "--config", MINI,
                         "--out", str(tmp_path), "--teleop", "none", "--timeout", "2", "--domain-id", str(ros_domain)],
                        env=ros_env, capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "no simulator answers env0/reset" in r.stdout
@@ -172,7 +172,7 @@ def test_record_without_a_simulator_gives_up_with_a_message(ros_env, ros_domain,
 def test_record_against_a_lockstep_sim_stops_with_a_hint(node_procs, ros_env, ros_domain, tmp_path):
     """A simulator in lockstep mode publishes s_0 and then waits for an action that never comes."""
     node_procs("sim_node.main", "-p", "env_id:=ppod_ros/Corridor-v0", "-p", "num_envs:=1")
-    r = subprocess.run([sys.executable, "-m", "ppod_ros.cli", "demos", "record", "--config",
+    r = subprocess.run([sys.executable, "-m", "ppod_ros.tools.cli", "demos", "record", "--config",
                         str(ROOT / "config" / "test_corridor.yaml"), "--out", str(tmp_path / "out"), "--teleop", "none",
                         "--timeout", "3", "--domain-id", str(ros_domain)],
                        env=ros_env, capture_output=True, text=True, timeout=120)

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from ppod_ros.config import ConfigError, DEFAULTS, effective_replay, flatten, load_config, unflatten
+from ppod_ros.core.config import ConfigError, DEFAULTS, effective_replay, flatten, load_config, unflatten
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -7,8 +7,8 @@ import time
 import numpy as np
 import pytest
 
-from ppod_ros import wire
-from ppod_ros.episode import (
+from ppod_ros.core import wire
+from ppod_ros.core.episode import (
     Episode,
     EpisodeFileError,
     EpisodeRecorder,
@@ -17,7 +17,7 @@ from ppod_ros.episode import (
     read_episode_info,
     write_episode,
 )
-from ppod_ros.protocol import ActionMsg, StepMsg
+from ppod_ros.core.protocol import ActionMsg, StepMsg
 
 FIELDS = ("obs", "actions", "rewards", "terminated", "truncated", "logps", "values")
 
@@ -99,7 +99,7 @@ def test_image_from_bytes_handles_row_padding():
 
 
 def test_fast_float_array_decoder_matches_rosbags():
-    from ppod_ros.episode import _f64_data, _typestore
+    from ppod_ros.core.episode import _f64_data, _typestore
 
     ts = _typestore()
     F = ts.types["std_msgs/msg/Float64MultiArray"]
@@ -140,7 +140,7 @@ def test_roundtrip_exact(tmp_path, kind, form):
 def test_image_messages_carry_the_step_key(tmp_path):
     from rosbags.rosbag2 import Reader
 
-    from ppod_ros.episode import _typestore
+    from ppod_ros.core.episode import _typestore
 
     ep = make_episode(T=4)
     p = write_episode(tmp_path / "e.mcap", ep, uid=4242)
@@ -251,7 +251,7 @@ def _raw_bag(path, topics, n_obs, n_steps, uid_of=lambda t: 5, msgtype_obs=None)
     """A hand-made bag (via rosbags) to test validation of foreign recordings."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from ppod_ros.episode import _typestore
+    from ppod_ros.core.episode import _typestore
 
     ts = _typestore()
     F = ts.types["std_msgs/msg/Float64MultiArray"]

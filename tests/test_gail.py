@@ -6,8 +6,8 @@ import torch
 import torch.nn.functional as F
 from gymnasium.spaces import Box, Discrete
 
-from ppod_ros.gail import Discriminator, relabel_rewards
-from ppod_ros.storage import RolloutStorage
+from ppod_ros.algo.gail import Discriminator, relabel_rewards
+from ppod_ros.algo.storage import RolloutStorage
 
 
 @pytest.fixture(autouse=True)

@@ -8,11 +8,11 @@ import pytest
 import torch
 
 import ppod_ros.envs  # noqa: F401
-from ppod_ros.config import load_config
-from ppod_ros.episode import EpisodeRecorder
-from ppod_ros.learner import Learner
-from ppod_ros.protocol import ActionMsg, StepMsg
-from ppod_ros.sources import LiveSlot, ReplaySlot
+from ppod_ros.core.config import load_config
+from ppod_ros.core.episode import EpisodeRecorder
+from ppod_ros.algo.learner import Learner
+from ppod_ros.core.protocol import ActionMsg, StepMsg
+from ppod_ros.algo.sources import LiveSlot, ReplaySlot
 
 
 def corridor_cfg(**over):

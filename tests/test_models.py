@@ -7,7 +7,7 @@ import pytest
 import torch
 from gymnasium.spaces import Box, Discrete
 
-from ppod_ros.models import CnnGruActorCritic, MlpActorCritic, build_model
+from ppod_ros.algo.models import CnnGruActorCritic, MlpActorCritic, build_model
 
 SMALL_IMG = (40, 40, 6)  # small but valid for the Nature CNN: keeps the tests fast
 SMALL_CFG = {"gru_hidden": 32}

@@ -8,9 +8,9 @@ import torch
 import torch.nn.functional as F
 from gymnasium.spaces import Box, Discrete
 
-from ppod_ros.models import build_model
-from ppod_ros.ppo import PPO, bc_losses, ppo_losses
-from ppod_ros.storage import RolloutStorage
+from ppod_ros.algo.models import build_model
+from ppod_ros.algo.ppo import PPO, bc_losses, ppo_losses
+from ppod_ros.algo.storage import RolloutStorage
 
 
 @pytest.fixture(autouse=True)

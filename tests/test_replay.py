@@ -8,8 +8,8 @@ import zlib
 import numpy as np
 import pytest
 
-from ppod_ros.episode import Episode, EpisodeFileError
-from ppod_ros.replay import (
+from ppod_ros.core.episode import Episode, EpisodeFileError
+from ppod_ros.algo.replay import (
     PRIORITY_EPS,
     EpisodeScheduler,
     ReplayStore,
@@ -322,7 +322,7 @@ def test_save_load_roundtrip(tmp_path):
 
 
 def test_save_is_incremental_and_cleans_up(tmp_path, monkeypatch):
-    import ppod_ros.replay as replay
+    import ppod_ros.algo.replay as replay
 
     st = filled_store()
     d = tmp_path / "r"

@@ -9,8 +9,8 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from ppod_ros import ros_convert as rc  # noqa: E402
-from ppod_ros.protocol import ActionMsg, StepMsg  # noqa: E402
+from ppod_ros.ros import codecs as rc  # noqa: E402
+from ppod_ros.core.protocol import ActionMsg, StepMsg  # noqa: E402
 
 pytestmark = pytest.mark.ros
 
@@ -161,7 +161,8 @@ def test_encoding_speed():
 
 # --- topic table ----------------------------------------------------------------------------------
 def test_topic_table_and_markdown():
-    from ppod_ros import topics, wire
+    from ppod_ros.ros import topics
+    from ppod_ros.core import wire
 
     for name, type_name in wire.TOPIC_TYPES.items():  # the table agrees with the wire layouts
         spec = next(t for t in topics.TOPICS.values() if t.name == name)
@@ -191,7 +192,7 @@ def test_topic_table_and_markdown():
 
 # --- environment -------------------------------------------------------------------------------
 def test_ros_environment_defaults():
-    from ppod_ros import rosenv
+    from ppod_ros.ros import environment as rosenv
 
     env = rosenv.ros_environment({"PATH": "/bin", "LD_LIBRARY_PATH": "/x"})
     assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST" and env["LD_LIBRARY_PATH"] == "/x"
@@ -206,7 +207,7 @@ def test_ros_environment_defaults():
 
 
 def test_cleanup_shm_removes_only_new_unused_files(tmp_path):
-    from ppod_ros import rosenv
+    from ppod_ros.ros import environment as rosenv
 
     if not rosenv.SHM_DIR.is_dir():
         pytest.skip("no /dev/shm")
@@ -224,7 +225,7 @@ def test_cleanup_shm_removes_only_new_unused_files(tmp_path):
 
 
 def test_declare_coercion():
-    from ppod_ros.rosenv import _coerce
+    from ppod_ros.ros.environment import _coerce
 
     assert _coerce(0.5, 1, "x") == 1.0 and isinstance(_coerce(0.5, 1, "x"), float)
     assert _coerce(3, 4.0, "x") == 4
@@ -239,8 +240,8 @@ def test_declare_coercion():
 def test_params_document_and_node_specs():
     import yaml
 
-    from ppod_ros import launch
-    from ppod_ros.rosenv import config_defaults
+    from ppod_ros.tools import launch
+    from ppod_ros.ros.environment import config_defaults
 
     cfg = config_defaults()
     cfg["env_kwargs"] = {}
@@ -259,7 +260,7 @@ def test_params_document_and_node_specs():
 def test_message_to_yaml_and_hz_stats():
     from std_msgs.msg import Float64MultiArray
 
-    from ppod_ros.topic_tools import get_field, hz_stats, message_to_yaml
+    from ppod_ros.tools.topic_tools import get_field, hz_stats, message_to_yaml
 
     m = Float64MultiArray()
     m.data = [float(i) for i in range(5)]
@@ -272,12 +273,12 @@ def test_message_to_yaml_and_hz_stats():
 
 
 def test_docs_tables_are_current():
-    """docs/ros.md embeds the generated topic table (``python -m ppod_ros.topics --markdown``)
+    """docs/ros.md embeds the generated topic table (``python -m ppod_ros.ros.topics --markdown``)
     and the ros.* parameter table (``--parameters``); regenerate them when this fails."""
     from pathlib import Path
 
-    from ppod_ros import topics
-    from ppod_ros.rosenv import parameters_markdown
+    from ppod_ros.ros import topics
+    from ppod_ros.ros.environment import parameters_markdown
 
     doc = (Path(__file__).resolve().parents[1] / "docs" / "ros.md").read_text()
     assert topics.markdown() in doc

@@ -20,7 +20,7 @@ DEMOS = REPO / "ppod_ros" / "data" / "demos" / "corridor"
 
 
 def _launch(node_procs, ros_domain, run_dir, *extra):
-    return node_procs([sys.executable, "-m", "ppod_ros.cli", "launch", str(CONFIG), "--domain-id", str(ros_domain),
+    return node_procs([sys.executable, "-m", "ppod_ros.tools.cli", "launch", str(CONFIG), "--domain-id", str(ros_domain),
                        "--run-dir", str(run_dir), "--no-color", "--set", f"demo_dir={DEMOS}",
                        "--set", "log.tensorboard=false", "--set", "ros.resend_timeout=0.5", "--set", "ros.lost_timeout=2.5", *extra],
                       name="launch", ros_args=False)
@@ -61,7 +61,7 @@ def test_launch_starts_and_stops_the_stack(node_procs, ros_env, ros_domain, tmp_
 
 
 def test_stack_learns_corridor_and_survives_a_killed_sim(node_procs, ros_env, ros_domain, tmp_path):
-    from ppod_ros.replay import ReplayStore
+    from ppod_ros.algo.replay import ReplayStore
 
     run_dir = tmp_path / "run"
     launch = _launch(node_procs, ros_domain, run_dir, "--frames", "30000", "--respawn",

@@ -14,9 +14,9 @@ def test_learner_pairs_rejects_malformed_and_answers_duplicates(node_procs, ros_
     from sensor_msgs.msg import Image
     from std_msgs.msg import Float64MultiArray
 
-    from ppod_ros import ros_convert as rc
-    from ppod_ros.protocol import StepMsg
-    from ppod_ros.topics import qos
+    from ppod_ros.ros import codecs as rc
+    from ppod_ros.core.protocol import StepMsg
+    from ppod_ros.ros.topics import qos
 
     learner = node_procs("learner_node.main", "-p", "env_id:=ppod_ros/MemoryCue-v0", "-p", "num_envs:=2",
                          "-p", "algo:=ppo", "-p", "ppo.num_steps:=64", "-p", "log.tensorboard:=false",

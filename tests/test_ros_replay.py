@@ -14,7 +14,7 @@ ENV = "ppod_ros/Corridor-v0"
 
 def _demo_dir(tmp_path):
     from ppod_ros.envs.scripted import make_demos
-    from ppod_ros.episode import write_episode
+    from ppod_ros.core.episode import write_episode
 
     d = tmp_path / "demos"
     d.mkdir()
@@ -28,10 +28,10 @@ def _demo_dir(tmp_path):
 def test_replayed_episode_looks_like_a_live_one(node_procs, ros_node, tmp_path):
     from std_msgs.msg import Float64MultiArray
 
-    from ppod_ros import ros_convert as rc
-    from ppod_ros.protocol import ActionMsg
-    from ppod_ros.replay import ReplayStore
-    from ppod_ros.topics import TOPICS, qos
+    from ppod_ros.ros import codecs as rc
+    from ppod_ros.core.protocol import ActionMsg
+    from ppod_ros.algo.replay import ReplayStore
+    from ppod_ros.ros.topics import TOPICS, qos
 
     demo_dir, demo = _demo_dir(tmp_path)
     run_dir = tmp_path / "run"

@@ -26,9 +26,9 @@ def test_sim_lockstep_remap_params_and_malformed_input(node_procs, ros_node, tmp
     from std_msgs.msg import Float64MultiArray
     from std_srvs.srv import Trigger
 
-    from ppod_ros import ros_convert as rc
-    from ppod_ros.protocol import ActionMsg
-    from ppod_ros.topics import qos
+    from ppod_ros.ros import codecs as rc
+    from ppod_ros.core.protocol import ActionMsg
+    from ppod_ros.ros.topics import qos
 
     sim = node_procs("sim_node.main", "--params-file", _params_file(tmp_path), "-r", "__ns:=/robot",
                      "-p", "ros.slot_prefix:=slot")
@@ -137,9 +137,9 @@ def test_sim_realtime_teleop_on_cmd_vel(node_procs, ros_node):
     from std_msgs.msg import Float64MultiArray
     from std_srvs.srv import Trigger
 
-    from ppod_ros import ros_convert as rc
+    from ppod_ros.ros import codecs as rc
     from ppod_ros.envs.teleop import twist_to_action
-    from ppod_ros.topics import qos
+    from ppod_ros.ros.topics import qos
 
     sim = node_procs("sim_node.main", "-p", "env_id:=ppod_ros/OneBoxEasyMini-v0", "-p", "num_envs:=1",
                      "-p", "ros.mode:=realtime", "-p", "ros.rate_hz:=20.0", "-p", "ros.preview_hz:=5.0")

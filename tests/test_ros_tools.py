@@ -20,7 +20,7 @@ def test_topic_and_node_tools(node_procs, ros_node, ros_env, ros_domain):
     assert ros_node.call(reset, Trigger.Request(), timeout=60).success  # the step is then re-sent every 0.3 s
 
     def ppod(*args, timeout=60):
-        r = subprocess.run([sys.executable, "-m", "ppod_ros.cli", *args, "--domain-id", str(ros_domain)],
+        r = subprocess.run([sys.executable, "-m", "ppod_ros.tools.cli", *args, "--domain-id", str(ros_domain)],
                            env=ros_env, capture_output=True, text=True, timeout=timeout)
         assert r.returncode == 0, f"ppod {' '.join(args)} -> {r.returncode}\n{r.stdout}\n{r.stderr}"
         return r.stdout
@@ -55,7 +55,7 @@ def test_topic_and_node_tools(node_procs, ros_node, ros_env, ros_domain):
             break
     assert "/sim_node" in out.split() and not any(line.startswith("/_") for line in out.split())
 
-    r = subprocess.run([sys.executable, "-m", "ppod_ros.cli", "topic", "info", "/no/such/topic", "--timeout", "0.5",
+    r = subprocess.run([sys.executable, "-m", "ppod_ros.tools.cli", "topic", "info", "/no/such/topic", "--timeout", "0.5",
                         "--domain-id", str(ros_domain)], env=ros_env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and "Unknown topic" in r.stderr
     assert sim.alive()

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ppod_ros.episode import Episode
-from ppod_ros.replay import ReplayStore, Schedule
+from ppod_ros.core.episode import Episode
+from ppod_ros.algo.replay import ReplayStore, Schedule
 
 
 def ep(value=0.0, ret=0.0, T=4) -> Episode:

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import ppod_ros.envs  # noqa: F401
-from ppod_ros.episode import Episode
+from ppod_ros.core.episode import Episode
 from ppod_ros.envs.scripted import (
     CONTROLLERS,
     corridor_solver,

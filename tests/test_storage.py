@@ -5,8 +5,8 @@ import pytest
 import torch
 from gymnasium.spaces import Discrete
 
-from ppod_ros.models import build_model
-from ppod_ros.storage import RolloutStorage
+from ppod_ros.algo.models import build_model
+from ppod_ros.algo.storage import RolloutStorage
 
 SMALL_IMG = (40, 40, 6)
 

@@ -119,7 +119,7 @@ def test_act_and_twist_take_the_same_decisions():
 # -- demonstrations --------------------------------------------------------------------------------
 @pytest.mark.parametrize("name", ALL_TASK_NAMES)
 def test_shipped_demonstration(name):
-    from ppod_ros.episode import read_episode
+    from ppod_ros.core.episode import read_episode
 
     path = DATA_DIR / name / "demo_000.mcap"
     assert path.exists(), f"{path} missing: run `ppod arena demos`"
@@ -140,7 +140,7 @@ def test_shipped_demonstration(name):
 
 
 def test_first_observation_of_the_demo_is_the_reset_frame():
-    from ppod_ros.episode import read_episode
+    from ppod_ros.core.episode import read_episode
 
     name = "one_box_easy_mini"
     ep = read_episode(DATA_DIR / name / "demo_000.mcap")
@@ -155,7 +155,7 @@ def test_first_observation_of_the_demo_is_the_reset_frame():
 
 
 def test_make_arena_demos_and_cli(tmp_path):
-    from ppod_ros.episode import read_episode
+    from ppod_ros.core.episode import read_episode
 
     paths = make_arena_demos(tmp_path, tasks=["one_box_easy_mini"], seed=4, log=lambda *_: None)
     assert paths == [tmp_path / "one_box_easy_mini" / "demo_000.mcap"]

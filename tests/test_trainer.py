@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from ppod_ros.config import load_config
+from ppod_ros.core.config import load_config
 from ppod_ros.trainer import Trainer, main as train_main
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -59,11 +59,11 @@ def _names(tasks) -> list[str]:
 def record_teleop_episode(env: ArenaEnv, seed: int, via_twist: bool = True, keep_obs: bool = True):
     """One tele-operated episode from ``env.reset(seed=seed)``.
 
-    Returns ``(episode, states)``: the :class:`~ppod_ros.episode.Episode` (``obs`` only if
+    Returns ``(episode, states)``: the :class:`~ppod_ros.core.episode.Episode` (``obs`` only if
     ``keep_obs``) and the list of privileged ``info`` dicts ``[info_0, ..., info_T]``.
     ``via_twist``: drive through ``twist()`` + :func:`twist_to_action`, the ROS tele-op path.
     """
-    from ..episode import Episode
+    from ppod_ros.core.episode import Episode
 
     base = env.unwrapped
     op = ArenaTeleop.for_env(base)
@@ -114,7 +114,7 @@ def make_arena_demos(out_dir=None, tasks=None, seed: int = 0, overwrite: bool = 
     ``tasks``: names as in :data:`ALL_TASK_NAMES` (default all eight, full and ``_mini``). The demo
     of a task comes from the first seed ``seed, seed + 1, ...`` whose episode succeeds.
     """
-    from ..episode import write_episode
+    from ppod_ros.core.episode import write_episode
 
     out_dir = DATA_DIR if out_dir is None else Path(out_dir)
     paths = []
@@ -326,7 +326,7 @@ def layout(out_dir=None) -> list[Path]:
 
 
 def _load_demo(task: str, demo=None):
-    from ..episode import read_episode
+    from ppod_ros.core.episode import read_episode
 
     path = Path(demo) if demo is not None else demo_path(task)
     return read_episode(path), path

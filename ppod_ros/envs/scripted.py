@@ -7,7 +7,7 @@ A controller is a callable ``controller(env, obs) -> action``; it may read privi
 * :func:`reacher_ik`             -- analytic 2-link inverse kinematics + PD on the joint angles.
 * :func:`corridor_solver`        -- the Corridor's correct action (privileged layout).
 * :func:`memory_cue_solver`      -- MemoryCue's cue, answered at the query step (privileged).
-* :func:`record_episode`         -- run one episode, return an :class:`~ppod_ros.episode.Episode`.
+* :func:`record_episode`         -- run one episode, return an :class:`~ppod_ros.core.episode.Episode`.
 * :func:`make_demos`             -- ``n`` successful episodes of an env id.
 * :data:`CONTROLLERS`            -- env id -> its controller.
 
@@ -30,7 +30,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.envs.box2d.lunar_lander import heuristic as _gym_lunar_lander_heuristic
 
-from ppod_ros.episode import Episode
+from ppod_ros.core.episode import Episode
 
 __all__ = [
     "lunar_lander_heuristic",
@@ -126,7 +126,7 @@ def record_episode(env: gym.Env, controller: Controller, seed: int, task: str,
                    max_steps: int = 100_000, reset_options: dict | None = None) -> Episode:
     """Run one episode of ``env`` from ``reset(seed=seed, options=reset_options)``.
 
-    Fills :class:`~ppod_ros.episode.Episode` as its docstring says: ``obs`` (T+1, ...) in the
+    Fills :class:`~ppod_ros.core.episode.Episode` as its docstring says: ``obs`` (T+1, ...) in the
     env's dtype, ``actions`` (T, act_dim) float64 (a discrete action is its index, act_dim 1),
     ``rewards`` (T,) float64, ``terminated``/``truncated`` (T,) bool (True only at the last step),
     ``logps`` (T,) zeros (scripted actions have probability 1), ``values`` (T+1,) NaN.

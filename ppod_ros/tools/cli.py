@@ -8,10 +8,10 @@ import sys
 # subcommand -> (module:function, one-line help). Imports are lazy so `ppod --help` is instant.
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("ppod_ros.trainer:main", "train in one process (no ROS) from a config file"),
-    "launch": ("ppod_ros.launch:main", "start the whole ROS 2 stack for a config file"),
-    "topic": ("ppod_ros.topic_tools:topic_main", "list | info | echo | hz, like `ros2 topic`"),
-    "node": ("ppod_ros.topic_tools:node_main", "list running nodes, like `ros2 node list`"),
-    "demos": ("ppod_ros.demos:main", "make, inspect and check demonstration bags"),
+    "launch": ("ppod_ros.tools.launch:main", "start the whole ROS 2 stack for a config file"),
+    "topic": ("ppod_ros.tools.topic_tools:topic_main", "list | info | echo | hz, like `ros2 topic`"),
+    "node": ("ppod_ros.tools.topic_tools:node_main", "list running nodes, like `ros2 node list`"),
+    "demos": ("ppod_ros.tools.demos:main", "make, inspect and check demonstration bags"),
     "arena": ("ppod_ros.envs.arena_tools:main", "render arena overviews, demo strips, trajectories"),
 }
 

@@ -3,7 +3,7 @@
 An :class:`Episode` holds ``s_0 .. s_T`` and the ``T`` transitions between them. On disk it is one
 rosbag2 bag in MCAP storage, written and read with the ``rosbags`` library (no ROS install needed;
 ``ros2 bag`` and Foxglove open it). The recorded topics are exactly the step topics of one env slot,
-encoded as in :mod:`ppod_ros.wire`, so playing the bag back is replaying the episode:
+encoded as in :mod:`ppod_ros.core.wire`, so playing the bag back is replaying the episode:
 
 * ``camera/image_raw`` (``sensor_msgs/msg/Image``, ``rgb8``) or ``state``
   (``std_msgs/msg/Float64MultiArray``) : ``s_t`` for t = 0..T;
@@ -48,8 +48,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import wire
-from .protocol import ActionMsg, StepMsg, new_episode_uid
+from ppod_ros.core import wire
+from ppod_ros.core.protocol import ActionMsg, StepMsg, new_episode_uid
 
 log = logging.getLogger(__name__)
 

@@ -132,7 +132,7 @@ def cleanup_shm(before: set[str] | None = None) -> list[str]:
 
 
 # --- node runtime -----------------------------------------------------------------------------
-#: Parameters of the ROS layer itself (group ``ros.*``), on top of :data:`ppod_ros.config.DEFAULTS`.
+#: Parameters of the ROS layer itself (group ``ros.*``), on top of :data:`ppod_ros.core.config.DEFAULTS`.
 #: Every node declares all of them; each node reads the ones it uses (see docs/ros.md).
 ROS_DEFAULTS: dict = {
     "slot_prefix": "env",
@@ -191,7 +191,7 @@ def config_defaults() -> dict:
     """The nested defaults every node declares: the core config plus the ``ros`` group."""
     import copy
 
-    from . import config
+    from ppod_ros.core import config
 
     d = copy.deepcopy(config.DEFAULTS)
     ros = d.setdefault("ros", {})
@@ -246,7 +246,7 @@ def declare_config(node) -> dict:
     import yaml
     from rclpy.parameter import Parameter
 
-    from . import config
+    from ppod_ros.core import config
 
     defaults = config_defaults()
     flat = config.flatten(defaults)
@@ -304,7 +304,7 @@ def parameters_markdown() -> str:
     """The parameter tables of docs/ros.md: the ``ros.*`` group, then every config parameter."""
     import json
 
-    from . import config
+    from ppod_ros.core import config
 
     def fmt(v):
         return f"`{json.dumps(v)}`" if not isinstance(v, str) else (f"`'{v}'`" if v else "`''`")

@@ -1,6 +1,6 @@
-"""Conversion between the core step protocol (:mod:`ppod_ros.protocol`) and ROS 2 messages.
+"""Conversion between the core step protocol (:mod:`ppod_ros.core.protocol`) and ROS 2 messages.
 
-Encoding (the table in docs/ros.md is generated from :mod:`ppod_ros.topics`):
+Encoding (the table in docs/ros.md is generated from :mod:`ppod_ros.ros.topics`):
 
 ==================  =====================================  ==============================================
 topic               type                                   content
@@ -14,7 +14,7 @@ step                std_msgs/msg/Float64MultiArray         [uid, t, reward, term
 action              std_msgs/msg/Float64MultiArray         [uid, t, logp, value, a_t...]
 ==================  =====================================  ==============================================
 
-The float layouts themselves are pure numpy and live in :mod:`ppod_ros.wire` (shared with the
+The float layouts themselves are pure numpy and live in :mod:`ppod_ros.core.wire` (shared with the
 in-process transport); this module only moves them in and out of message objects, fast
 (``tobytes`` / ``np.frombuffer``, ``array.array`` for ``Float64MultiArray.data``).
 
@@ -36,8 +36,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import wire
-from .protocol import EPISODE_UID_MAX, ActionMsg, StepMsg
+from ppod_ros.core import wire
+from ppod_ros.core.protocol import EPISODE_UID_MAX, ActionMsg, StepMsg
 
 IMAGE_ENCODING = wire.IMAGE_ENCODING
 IMAGE_FRAME_ID = wire.IMAGE_FRAME_ID

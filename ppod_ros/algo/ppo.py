@@ -41,7 +41,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .storage import RolloutStorage
+from ppod_ros.algo.storage import RolloutStorage
 
 __all__ = ["PPO", "ppo_losses", "bc_losses", "DEFAULTS"]
 

@@ -1,7 +1,7 @@
 """Wire layouts of the step protocol: the one place that says which number goes where.
 
-Pure numpy, no rclpy: the ROS nodes (:mod:`ppod_ros.ros_convert`), the in-process transport and the
-episode bags (:mod:`ppod_ros.episode`) all encode and decode with these helpers, so a bag replayed
+Pure numpy, no rclpy: the ROS nodes (:mod:`ppod_ros.ros.codecs`), the in-process transport and the
+episode bags (:mod:`ppod_ros.core.episode`) all encode and decode with these helpers, so a bag replayed
 with ``ros2 bag play`` is exactly what the learner sees live.
 
 Every per-step quantity travels as a flat ``float64`` vector (``std_msgs/msg/Float64MultiArray.data``,
@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .protocol import EPISODE_UID_MAX, ActionMsg, StepMsg
+from ppod_ros.core.protocol import EPISODE_UID_MAX, ActionMsg, StepMsg
 
 # --- topics and types ----------------------------------------------------------------------
 TOPIC_IMAGE = "camera/image_raw"

@@ -13,7 +13,7 @@ reader acknowledged them, so the depth costs memory only while a reader lags. Se
 (best effort) only for preview streams. ``cmd_vel`` is subscribed best effort so that reliable and best-effort tele-op
 publishers both match (a best-effort subscription matches either).
 
-``python -m ppod_ros.topics --markdown`` prints the tables for the README / docs/ros.md
+``python -m ppod_ros.ros.topics --markdown`` prints the tables for the README / docs/ros.md
 (``--parameters``: the node parameter tables).
 
 This module imports rclpy lazily: the table itself is plain data.
@@ -216,7 +216,7 @@ def markdown() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m ppod_ros.topics", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m ppod_ros.ros.topics", description=__doc__.split("\n")[0])
     p.add_argument("--markdown", action="store_true", help="print the topic/service/QoS tables")
     p.add_argument("--parameters", action="store_true", help="print the node parameter tables")
     args = p.parse_args(argv)
@@ -224,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.markdown:
             print(markdown())
         if args.parameters:
-            from .rosenv import parameters_markdown
+            from ppod_ros.ros.environment import parameters_markdown
 
             print(("\n" if args.markdown else "") + parameters_markdown())
     else:

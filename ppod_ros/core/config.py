@@ -22,7 +22,7 @@ NODE_SECTIONS = ("sim_node", "replay_node", "learner_node")
 
 
 def _ros_defaults() -> dict:
-    from .rosenv import ROS_DEFAULTS  # plain data; rosenv imports nothing from ROS at module level
+    from ppod_ros.ros.environment import ROS_DEFAULTS  # plain data; rosenv imports nothing from ROS at module level
 
     return dict(ROS_DEFAULTS)
 

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .learner import FrameStacker, Learner
+from ppod_ros.algo.learner import FrameStacker, Learner
 
 
 def demo_sequences(episodes, k: int):
@@ -95,8 +95,8 @@ def evaluate_policy(learner: Learner, env, episodes: int, seed: int, success_thr
 
 
 def train_bc(cfg: dict, log=print) -> dict:
-    from .replay import ReplayStore
-    from .trainer import load_demos, make_env, seed_everything, set_torch_threads
+    from ppod_ros.algo.replay import ReplayStore
+    from ppod_ros.trainer import load_demos, make_env, seed_everything, set_torch_threads
 
     seed_everything(int(cfg["seed"]))
     store = ReplayStore({**cfg["replay"], "seed": int(cfg["seed"])})

@@ -58,7 +58,7 @@ evicting them at once. A success always finds room (if protected demonstrations 
 the newest success is kept beyond the bound).
 
 Persistence. :meth:`ReplayStore.save` writes every episode as one MCAP bag
-(:func:`ppod_ros.episode.write_episode`) under ``episodes/`` and an ``index.json`` with the schedule,
+(:func:`ppod_ros.core.episode.write_episode`) under ``episodes/`` and an ``index.json`` with the schedule,
 the RNG state, the order of both buffers and which entries are demonstrations. Incremental: a bag is
 written once per (entry, value revision); atomic: bags are written to temporary names and renamed,
 the index is replaced atomically, and only then are bags no longer referenced deleted, so a crash at
@@ -81,15 +81,15 @@ from pathlib import Path
 
 import numpy as np
 
-from .episode import Episode, EpisodeFileError, read_episode, write_episode
-from .protocol import EPISODE_UID_MAX
+from ppod_ros.core.episode import Episode, EpisodeFileError, read_episode, write_episode
+from ppod_ros.core.protocol import EPISODE_UID_MAX
 
 log = logging.getLogger(__name__)
 
 PRIORITY_EPS = 1e-6
 INDEX_NAME = "index.json"
 EPISODE_DIR = "episodes"
-INDEX_FORMAT = "ppod_ros.replay"
+INDEX_FORMAT = "ppod_ros.algo.replay"
 INDEX_VERSION = 1
 
 DEFAULTS = {

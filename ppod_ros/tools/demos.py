@@ -10,7 +10,7 @@
 
 Demos of the vector tasks come from scripted controllers (gymnasium's LunarLander heuristic, an
 inverse-kinematics controller for Reacher); only successful episodes are kept. ``record`` is the
-capture path a human uses (:mod:`ppod_ros.capture`).
+capture path a human uses (:mod:`ppod_ros.tools.capture`).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def make_scripted_demos(task: str, n: int | None = None, out: Path | None = None
     import ppod_ros.envs  # noqa: F401
     from ppod_ros.envs import scripted
 
-    from .episode import write_episode
+    from ppod_ros.core.episode import write_episode
 
     env_id, ctrl_name, n_default, reset_options = SCRIPTED[task]
     n = n_default if n is None else n
@@ -77,13 +77,13 @@ def main(argv: list[str] | None = None) -> int:
         p = sub.add_parser(name, help=helptext)
         p.add_argument("target", type=Path)
         p.add_argument("--task", help="also require this task name in the metadata")
-    from .capture import add_record_parser
+    from ppod_ros.tools.capture import add_record_parser
 
     add_record_parser(sub)
     args = ap.parse_args(argv)
 
     if args.cmd == "record":
-        from .capture import main as record_main
+        from ppod_ros.tools.capture import main as record_main
 
         return record_main(args)
     if args.cmd == "make":
@@ -100,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ppod demos: unknown task '{args.task}'", file=sys.stderr)
         return 2
 
-    from .episode import EpisodeFileError, read_episode
+    from ppod_ros.core.episode import EpisodeFileError, read_episode
 
     try:
         bags = _bags(args.target)

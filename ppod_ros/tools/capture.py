@@ -36,8 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .episode import Episode, EpisodeRecorder, write_episode
-from .protocol import StepMsg
+from ppod_ros.core.episode import Episode, EpisodeRecorder, write_episode
+from ppod_ros.core.protocol import StepMsg
 
 __all__ = ["DemoWriter", "KEY_BINDINGS", "key_to_twist", "ShadowTeleop", "CaptureNode", "main"]
 
@@ -150,8 +150,8 @@ class ShadowTeleop:
     """
 
     def __init__(self, cfg: dict, slot: int = 0):
-        from .envs.teleop import ArenaTeleop
-        from .rosenv import make_env
+        from ppod_ros.envs.teleop import ArenaTeleop
+        from ppod_ros.ros.environment import make_env
 
         self.env = make_env(cfg)
         self.op = ArenaTeleop.for_env(self.env.unwrapped)
@@ -194,15 +194,15 @@ class ShadowTeleop:
 # --- ROS ---------------------------------------------------------------------------------------
 class CaptureNode:
     """The rclpy side: reset client, paired subscriptions, ``cmd_vel`` publisher, on a
-    :class:`ppod_ros.topic_tools.CliSession` (own context) with a visible node ``demo_recorder``."""
+    :class:`ppod_ros.tools.topic_tools.CliSession` (own context) with a visible node ``demo_recorder``."""
 
     def __init__(self, cfg: dict, writer: DemoWriter, *, slot: int = 0, teleop: str = "none",
                  n: int = 1, domain_id: int | None = None, pause: float = 1.0, log=print,
                  speed: float = 1.0, turn: float = 1.0):
-        from . import ros_convert as rc
-        from .rosenv import env_spaces
-        from .topic_tools import CliSession
-        from .topics import qos, slot_topic
+        from ppod_ros.ros import codecs as rc
+        from ppod_ros.ros.environment import env_spaces
+        from ppod_ros.tools.topic_tools import CliSession
+        from ppod_ros.ros.topics import qos, slot_topic
 
         self.rc = rc
         self.writer, self.slot, self.n, self.pause, self.log = writer, int(slot), int(n), float(pause), log
@@ -418,7 +418,7 @@ def add_record_parser(sub) -> None:
 
 
 def main(args) -> int:
-    from .config import ConfigError, load_config
+    from ppod_ros.core.config import ConfigError, load_config
 
     try:
         cfg = load_config(args.config, args.overrides)
@@ -429,7 +429,7 @@ def main(args) -> int:
         print("ppod demos record: --n must be at least 1", file=sys.stderr)
         return 2
     if args.teleop == "scripted":
-        from .envs import ARENA_TASKS
+        from ppod_ros.envs import ARENA_TASKS
 
         if not any(str(cfg.get("task", "")).startswith(t) for t in ARENA_TASKS):
             print(f"ppod demos record: --teleop scripted drives the arena tasks only, not '{cfg.get('task')}'",

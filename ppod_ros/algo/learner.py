@@ -1,7 +1,7 @@
 """The learner: batched inference over env slots, rollout storage and the PPO(+D) update.
 
-It receives :class:`~ppod_ros.protocol.StepMsg` and answers with
-:class:`~ppod_ros.protocol.ActionMsg`. **No code path here depends on where a step came from**:
+It receives :class:`~ppod_ros.core.protocol.StepMsg` and answers with
+:class:`~ppod_ros.core.protocol.ActionMsg`. **No code path here depends on where a step came from**:
 a replayed step is just a step whose executed action happens to be the recorded one and whose
 behaviour log-prob is 0. PPO's ratio ``exp(logp_new - logp_behaviour)`` then equals
 ``pi_theta(a|s)`` on replayed steps, which is PPO+D's importance-sampling correction (Eq. 4).
@@ -26,10 +26,10 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from .models import build_model
-from .ppo import PPO
-from .protocol import ActionMsg, StepMsg
-from .storage import RolloutStorage
+from ppod_ros.algo.models import build_model
+from ppod_ros.algo.ppo import PPO
+from ppod_ros.core.protocol import ActionMsg, StepMsg
+from ppod_ros.algo.storage import RolloutStorage
 
 
 @dataclass

@@ -41,7 +41,7 @@ class CliSession:
     """rclpy context + a node (hidden by default), with graph waits."""
 
     def __init__(self, domain_id: int | None, node_name: str | None = None):
-        from .rosenv import apply_ros_defaults, effective_domain_id
+        from ppod_ros.ros.environment import apply_ros_defaults, effective_domain_id
 
         apply_ros_defaults(domain_id)
         import rclpy
@@ -301,7 +301,7 @@ def _compatible_qos(pubs, depth: int = 10):
 
 
 def _resolve_type(s: CliSession, name: str, given: str | None, timeout: float):
-    from .topics import msg_class
+    from ppod_ros.ros.topics import msg_class
 
     if given:
         return msg_class(given), given

@@ -10,7 +10,7 @@ available from the wheels).
   --ros-args --params-file run_dir/launch_params.yaml -r __node:=<name>``, with the full parent
   environment (the ROS wheels need ``LD_LIBRARY_PATH``) plus ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``
   unless the user set it, and ``ROS_DOMAIN_ID`` = ``--domain-id``, else the user's
-  ``ROS_DOMAIN_ID``, else :data:`ppod_ros.rosenv.DEFAULT_DOMAIN_ID`.
+  ``ROS_DOMAIN_ID``, else :data:`ppod_ros.ros.environment.DEFAULT_DOMAIN_ID`.
 * Prefixes every output line of a node with its name (coloured on a terminal) and keeps a copy in
   ``run_dir/logs/<name>.log``.
 * Ctrl-C / SIGTERM stops every node: SIGINT, then SIGTERM after ``--grace`` seconds, then SIGKILL.
@@ -35,7 +35,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .rosenv import DEFAULT_DOMAIN_ID, effective_domain_id, ros_environment
+from ppod_ros.ros.environment import DEFAULT_DOMAIN_ID, effective_domain_id, ros_environment
 
 COLOURS = ("\033[36m", "\033[33m", "\033[35m", "\033[32m", "\033[34m", "\033[31m")
 RESET = "\033[0m"
@@ -282,7 +282,7 @@ def node_specs(cfg: dict) -> list[NodeSpec]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .config import add_override_arguments, overrides_from_args
+    from ppod_ros.core.config import add_override_arguments, overrides_from_args
 
     ap = argparse.ArgumentParser(
         prog="ppod launch",
@@ -297,7 +297,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-color", action="store_true", help="no colours in the output")
     args = ap.parse_args(argv)
 
-    from .config import ConfigError, load_config
+    from ppod_ros.core.config import ConfigError, load_config
 
     overrides = overrides_from_args(args)
     try:

@@ -2,7 +2,7 @@
 
 * :class:`LiveSlot` drives a gymnasium env: it starts an episode on request (no auto-reset), steps
   only on the action for its pending step, and echoes the behaviour log-prob of that action.
-* :class:`ReplaySlot` serves a recorded :class:`~ppod_ros.episode.Episode` through the very same
+* :class:`ReplaySlot` serves a recorded :class:`~ppod_ros.core.episode.Episode` through the very same
   interface: first the episode's own ``s_0``, then one recorded step per action received, with the
   recorded action and behaviour log-prob 0 (probability 1). One recorded step per agent step: demos
   are recorded at the agent's step size (frame skip happens inside the env).
@@ -22,8 +22,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .episode import Episode, EpisodeRecorder
-from .protocol import ActionMsg, StepMsg, as_action_array, new_episode_uid
+from ppod_ros.core.episode import Episode, EpisodeRecorder
+from ppod_ros.core.protocol import ActionMsg, StepMsg, as_action_array, new_episode_uid
 
 
 class StepError(ValueError):
@@ -158,7 +158,7 @@ class Coordinator:
     """
 
     def __init__(self, store, num_slots: int, seed: int = 0, task: str = "", window: int = 100, record: bool | None = None, add_successes: bool = True):
-        from .replay import EpisodeScheduler
+        from ppod_ros.algo.replay import EpisodeScheduler
 
         self.store = store
         self.num_slots = num_slots

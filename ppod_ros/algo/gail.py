@@ -31,8 +31,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .models import _ACTIVATIONS, _init_layer, action_space_info, to_tensor
-from .storage import RolloutStorage
+from ppod_ros.algo.models import _ACTIVATIONS, _init_layer, action_space_info, to_tensor
+from ppod_ros.algo.storage import RolloutStorage
 
 __all__ = ["Discriminator", "relabel_rewards", "DEFAULTS"]
 
