@@ -42,12 +42,14 @@ def _bare_frames(res: int, seconds: float) -> float:
     cid = p.connect(p.DIRECT)
     try:
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=[20, 20, 0.5], physicsClientId=cid)
-        vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[20, 20, 0.5], rgbaColor=[.5, .5, .5, 1],
-                                  physicsClientId=cid)
+        vis = p.createVisualShape(
+            p.GEOM_BOX, halfExtents=[20, 20, 0.5], rgbaColor=[0.5, 0.5, 0.5, 1], physicsClientId=cid
+        )
         p.createMultiBody(0, col, vis, [20, 20, -0.5], physicsClientId=cid)
         for i in range(6):
-            vis = p.createVisualShape(p.GEOM_BOX, halfExtents=[2, 2, 1], rgbaColor=[.7, .5, .3, 1],
-                                      physicsClientId=cid)
+            vis = p.createVisualShape(
+                p.GEOM_BOX, halfExtents=[2, 2, 1], rgbaColor=[0.7, 0.5, 0.3, 1], physicsClientId=cid
+            )
             p.createMultiBody(0, -1, vis, [5 + 5 * i, 20, 1], physicsClientId=cid)
         vis = p.createVisualShape(p.GEOM_SPHERE, radius=1.5, rgbaColor=[0, 1, 0, 1], physicsClientId=cid)
         p.createMultiBody(0, -1, vis, [10, 25, 3.5], physicsClientId=cid)
@@ -55,8 +57,9 @@ def _bare_frames(res: int, seconds: float) -> float:
         proj = p.computeProjectionMatrixFOV(70, 1, 0.02, 80, physicsClientId=cid)
 
         def one():
-            p.getCameraImage(res, res, view, proj, renderer=p.ER_TINY_RENDERER,
-                             flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=cid)
+            p.getCameraImage(
+                res, res, view, proj, renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=cid
+            )
 
         return _rate(one, seconds)
     finally:
@@ -142,8 +145,7 @@ def measure(kind: str, procs: int, **kw) -> dict:
         return _worker((kind, kw))
     ctx = mp.get_context("spawn")
     with ctx.Pool(procs) as pool:
-        rates = pool.map(_worker, [(kind, dict(kw, **({"seed": i} if kind == "env" else {})))
-                                   for i in range(procs)])
+        rates = pool.map(_worker, [(kind, dict(kw, **({"seed": i} if kind == "env" else {}))) for i in range(procs)])
     out = {k: float(sum(r[k] for r in rates)) for k in ("wall", "cpu")}
     for k in ("render_cpu_share", "render_ms", "overhead_ms"):
         if k in rates[0]:
@@ -165,14 +167,28 @@ def main(argv=None) -> int:
     def row(label, kind, **kw):
         r1 = measure(kind, 1, seconds=sec, **kw)
         r2 = measure(kind, 2, seconds=sec, **kw)
-        rows.append({"what": label, "kind": kind, **kw,
-                     "per_s_1proc": round(r1["wall"], 1), "per_cpu_s_1proc": round(r1["cpu"], 1),
-                     "per_s_2procs": round(r2["wall"], 1), "per_cpu_s_2procs": round(r2["cpu"], 1),
-                     **{k: round(r1[k], 4) for k in ("render_cpu_share", "render_ms", "overhead_ms") if k in r1}})
-        extra = f"   render {100 * r1['render_cpu_share']:.0f} % of a step, other {r1['overhead_ms']:.2f} ms" \
-            if "overhead_ms" in r1 else ""
-        print(f"{label:<40} 1 proc {r1['wall']:6.0f}/s ({r1['cpu']:6.0f} per CPU-s)   "
-              f"2 procs {r2['wall']:6.0f}/s ({r2['cpu']:6.0f} per CPU-s){extra}", flush=True)
+        rows.append(
+            {
+                "what": label,
+                "kind": kind,
+                **kw,
+                "per_s_1proc": round(r1["wall"], 1),
+                "per_cpu_s_1proc": round(r1["cpu"], 1),
+                "per_s_2procs": round(r2["wall"], 1),
+                "per_cpu_s_2procs": round(r2["cpu"], 1),
+                **{k: round(r1[k], 4) for k in ("render_cpu_share", "render_ms", "overhead_ms") if k in r1},
+            }
+        )
+        extra = (
+            f"   render {100 * r1['render_cpu_share']:.0f} % of a step, other {r1['overhead_ms']:.2f} ms"
+            if "overhead_ms" in r1
+            else ""
+        )
+        print(
+            f"{label:<40} 1 proc {r1['wall']:6.0f}/s ({r1['cpu']:6.0f} per CPU-s)   "
+            f"2 procs {r2['wall']:6.0f}/s ({r2['cpu']:6.0f} per CPU-s){extra}",
+            flush=True,
+        )
 
     load0 = os.getloadavg()
     print(f"python {platform.python_version()}, {os.cpu_count()} cpus, {sec:g} s per measurement")
@@ -194,23 +210,32 @@ def main(argv=None) -> int:
             r["vs_bare_frame_cpu"] = round(r["per_cpu_s_1proc"] / bare[res]["per_cpu_s_1proc"], 3)
             r["vs_arena_frame_cpu"] = round(r["per_cpu_s_1proc"] / arena[res]["per_cpu_s_1proc"], 3)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    meta = {"python": platform.python_version(), "cpus": os.cpu_count(), "seconds": sec,
-            "load_avg_at_start": load0, "load_avg_at_end": os.getloadavg(),
-            "time": time.strftime("%Y-%m-%d %H:%M:%S"),
-            "note": "per_cpu_s = calls per second of the process's own CPU time (robust to other load "
-                    "on the machine); per_s = wall clock (2 procs: summed over both)"}
+    meta = {
+        "python": platform.python_version(),
+        "cpus": os.cpu_count(),
+        "seconds": sec,
+        "load_avg_at_start": load0,
+        "load_avg_at_end": os.getloadavg(),
+        "time": time.strftime("%Y-%m-%d %H:%M:%S"),
+        "note": "per_cpu_s = calls per second of the process's own CPU time (robust to other load "
+        "on the machine); per_s = wall clock (2 procs: summed over both)",
+    }
     args.out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
     print(f"\nload average at start {load0[0]:.1f}, at end {os.getloadavg()[0]:.1f}\n")
-    print("| measurement | 1 process /s | per CPU-s | 2 processes /s (sum) | 2 procs per CPU-s (sum) "
-          "| render share of a step | physics + Python per step | vs bare frame | vs arena frame |")
+    print(
+        "| measurement | 1 process /s | per CPU-s | 2 processes /s (sum) | 2 procs per CPU-s (sum) "
+        "| render share of a step | physics + Python per step | vs bare frame | vs arena frame |"
+    )
     print("|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         rb = f"{r['vs_bare_frame_cpu']:.2f}" if "vs_bare_frame_cpu" in r else ""
         ra = f"{r['vs_arena_frame_cpu']:.2f}" if "vs_arena_frame_cpu" in r else ""
         sh = f"{100 * r['render_cpu_share']:.0f} %" if "render_cpu_share" in r else ""
         oh = f"{r['overhead_ms']:.2f} ms" if "overhead_ms" in r else ""
-        print(f"| {r['what']} | {r['per_s_1proc']:.0f} | {r['per_cpu_s_1proc']:.0f} | {r['per_s_2procs']:.0f} "
-              f"| {r['per_cpu_s_2procs']:.0f} | {sh} | {oh} | {rb} | {ra} |")
+        print(
+            f"| {r['what']} | {r['per_s_1proc']:.0f} | {r['per_cpu_s_1proc']:.0f} | {r['per_s_2procs']:.0f} "
+            f"| {r['per_cpu_s_2procs']:.0f} | {sh} | {oh} | {rb} | {ra} |"
+        )
     print(f"\nsaved {args.out}")
     return 0
 

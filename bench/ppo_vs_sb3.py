@@ -44,7 +44,17 @@ def run_ours(steps: int, seed: int) -> dict:
     from ppod_ros.core.config import load_config
     from ppod_ros.trainer import Trainer
 
-    cfg = load_config(ROOT / "config" / "lunar_lander.yaml", [f"total_frames={steps}", f"seed={seed}", f"run_dir=runs/bench_ours_{seed}", "log.progress=false", "log.tensorboard=false", "log.checkpoint_every=0"])
+    cfg = load_config(
+        ROOT / "config" / "lunar_lander.yaml",
+        [
+            f"total_frames={steps}",
+            f"seed={seed}",
+            f"run_dir=runs/bench_ours_{seed}",
+            "log.progress=false",
+            "log.tensorboard=false",
+            "log.checkpoint_every=0",
+        ],
+    )
     tr = Trainer(cfg, log=lambda *_: None)
     t0 = time.perf_counter()
     summary = tr.run()
@@ -53,10 +63,18 @@ def run_ours(steps: int, seed: int) -> dict:
 
     def pol(obs):
         with torch.no_grad():
-            a, _, _, _ = model.act(torch.as_tensor(obs[None], dtype=torch.float32), model.initial_state(1), torch.ones(1))
+            a, _, _, _ = model.act(
+                torch.as_tensor(obs[None], dtype=torch.float32), model.initial_state(1), torch.ones(1)
+            )
         return int(a[0, 0])
 
-    return {"steps": tr.learner.frames, "wall_s": wall, "steps_per_s": tr.learner.frames / wall, "train_mean_return_last100": summary["mean_return"], "eval_mean_return": evaluate(pol, 100, 50_000)}
+    return {
+        "steps": tr.learner.frames,
+        "wall_s": wall,
+        "steps_per_s": tr.learner.frames / wall,
+        "train_mean_return_last100": summary["mean_return"],
+        "eval_mean_return": evaluate(pol, 100, 50_000),
+    }
 
 
 def run_sb3(steps: int, seed: int) -> dict:
@@ -65,12 +83,34 @@ def run_sb3(steps: int, seed: int) -> dict:
     from stable_baselines3.common.monitor import Monitor  # noqa: F401
 
     venv = make_vec_env("LunarLander-v3", n_envs=8, seed=seed)
-    model = PPO("MlpPolicy", venv, n_steps=2048, batch_size=64, n_epochs=10, learning_rate=3e-4, gamma=0.99, gae_lambda=0.95, clip_range=0.2, ent_coef=0.0, vf_coef=0.5, max_grad_norm=0.5, seed=seed, device="cpu", verbose=0)
+    model = PPO(
+        "MlpPolicy",
+        venv,
+        n_steps=2048,
+        batch_size=64,
+        n_epochs=10,
+        learning_rate=3e-4,
+        gamma=0.99,
+        gae_lambda=0.95,
+        clip_range=0.2,
+        ent_coef=0.0,
+        vf_coef=0.5,
+        max_grad_norm=0.5,
+        seed=seed,
+        device="cpu",
+        verbose=0,
+    )
     t0 = time.perf_counter()
     model.learn(total_timesteps=steps)
     wall = time.perf_counter() - t0
     buf = [ep["r"] for ep in model.ep_info_buffer]
-    return {"steps": int(model.num_timesteps), "wall_s": wall, "steps_per_s": model.num_timesteps / wall, "train_mean_return_last100": float(np.mean(buf)) if buf else float("nan"), "eval_mean_return": evaluate(lambda o: int(model.predict(o, deterministic=False)[0]), 100, 50_000)}
+    return {
+        "steps": int(model.num_timesteps),
+        "wall_s": wall,
+        "steps_per_s": model.num_timesteps / wall,
+        "train_mean_return_last100": float(np.mean(buf)) if buf else float("nan"),
+        "eval_mean_return": evaluate(lambda o: int(model.predict(o, deterministic=False)[0]), 100, 50_000),
+    }
 
 
 def main() -> None:
@@ -87,13 +127,25 @@ def main() -> None:
         print(f"seed {seed} ours: {ours}", flush=True)
         sb3 = run_sb3(args.steps, seed)
         print(f"seed {seed} sb3:  {sb3}", flush=True)
-        rows.append({"seed": seed, "ours": ours, "sb3": sb3, "ratio_steps_per_s": ours["steps_per_s"] / sb3["steps_per_s"]})
-    result = {"machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch thread(s)", "steps": args.steps, "rows": rows}
+        rows.append(
+            {"seed": seed, "ours": ours, "sb3": sb3, "ratio_steps_per_s": ours["steps_per_s"] / sb3["steps_per_s"]}
+        )
+    result = {
+        "machine": f"{platform.processor() or platform.machine()}, {torch.get_num_threads()} torch thread(s)",
+        "steps": args.steps,
+        "rows": rows,
+    }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
-    print(f"\n| seed | ours steps/s | SB3 steps/s | ratio | ours eval return | SB3 eval return |\n|---|---|---|---|---|---|")
+    print(
+        "\n| seed | ours steps/s | SB3 steps/s | ratio | ours eval return | SB3 eval return |"
+        "\n|---|---|---|---|---|---|"
+    )
     for r in rows:
-        print(f"| {r['seed']} | {r['ours']['steps_per_s']:.0f} | {r['sb3']['steps_per_s']:.0f} | {r['ratio_steps_per_s']:.2f} | {r['ours']['eval_mean_return']:.1f} | {r['sb3']['eval_mean_return']:.1f} |")
+        print(
+            f"| {r['seed']} | {r['ours']['steps_per_s']:.0f} | {r['sb3']['steps_per_s']:.0f} | "
+            f"{r['ratio_steps_per_s']:.2f} | {r['ours']['eval_mean_return']:.1f} | {r['sb3']['eval_mean_return']:.1f} |"
+        )
 
 
 if __name__ == "__main__":

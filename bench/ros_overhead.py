@@ -45,6 +45,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from ppod_ros.core.sessions.pairing import StepPairer  # noqa: E402
 from ppod_ros.ros.environment import apply_ros_defaults, ros_environment  # noqa: E402
 
 
@@ -57,8 +58,9 @@ def _run(cmd: list[str], env: dict, log: Path, timeout: float) -> tuple[int, flo
     cpu0, t0 = _children_cpu(), time.monotonic()
     with open(log, "wb") as fh:
         try:
-            code = subprocess.run(cmd, env=env, stdout=fh, stderr=subprocess.STDOUT, timeout=timeout,
-                                  cwd=REPO).returncode
+            code = subprocess.run(
+                cmd, env=env, stdout=fh, stderr=subprocess.STDOUT, timeout=timeout, cwd=REPO
+            ).returncode
         except subprocess.TimeoutExpired:
             code = -1
     return code, time.monotonic() - t0, _children_cpu() - cpu0
@@ -72,10 +74,30 @@ def training(args, env: dict, tmp: Path) -> dict:
         common += ["--set", s]
     out = {}
     runs = {
-        "in_process": [sys.executable, "-m", "ppod_ros.tools.cli", "train", args.config, "--run-dir", str(tmp / "inproc"),
-                       "--no-progress", *common],
-        "ros": [sys.executable, "-m", "ppod_ros.tools.cli", "launch", args.config, "--run-dir", str(tmp / "ros"),
-                "--domain-id", str(args.domain_id), "--no-color", *common],
+        "in_process": [
+            sys.executable,
+            "-m",
+            "ppod_ros.tools.cli",
+            "train",
+            args.config,
+            "--run-dir",
+            str(tmp / "inproc"),
+            "--no-progress",
+            *common,
+        ],
+        "ros": [
+            sys.executable,
+            "-m",
+            "ppod_ros.tools.cli",
+            "launch",
+            args.config,
+            "--run-dir",
+            str(tmp / "ros"),
+            "--domain-id",
+            str(args.domain_id),
+            "--no-color",
+            *common,
+        ],
     }
     for name, cmd in runs.items():
         print(f"[{name}] {' '.join(cmd[3:])}", flush=True)
@@ -96,8 +118,11 @@ def training(args, env: dict, tmp: Path) -> dict:
             "success_rate": s.get("success_rate", s.get("replay/success_rate")),
         }
         out[name] = row
-        print(f"[{name}] {row['fps']:.0f} frames/s ({frames} frames in {row['train_wall_s']:.1f} s), "
-              f"{row['cpu_s']:.1f} CPU-s, success {row['success_rate']}", flush=True)
+        print(
+            f"[{name}] {row['fps']:.0f} frames/s ({frames} frames in {row['train_wall_s']:.1f} s), "
+            f"{row['cpu_s']:.1f} CPU-s, success {row['success_rate']}",
+            flush=True,
+        )
     out["ratio_fps"] = out["ros"]["fps"] / out["in_process"]["fps"]
     out["ratio_cpu"] = out["ros"]["cpu_s"] / out["in_process"]["cpu_s"]
     return out
@@ -111,27 +136,45 @@ def pingpong(args, env: dict, tmp: Path) -> dict:
     from std_msgs.msg import Float64MultiArray
     from std_srvs.srv import Trigger
 
-    from ppod_ros.ros import codecs as rc
-    from ppod_ros.core.protocol import ActionMsg
-    from ppod_ros.ros.environment import env_spaces, make_executor
-    from ppod_ros.ros.topics import qos, quiet_events, slot_topic
     from ppod_ros.core.config import load_config
+    from ppod_ros.core.protocol import ActionMsg
+    from ppod_ros.experiment import make_env
+    from ppod_ros.ros import codecs as rc
+    from ppod_ros.ros.executor import make_executor
+    from ppod_ros.ros.topics import qos, quiet_events, slot_topic
 
     cfg = load_config(args.config, args.overrides)
-    obs_space, action_space = env_spaces(cfg)
+    probe = make_env(cfg)  # the configured env's spaces (made once and closed)
+    try:
+        obs_space, action_space = probe.observation_space, probe.action_space
+    finally:
+        probe.close()
     codec = rc.ObsCodec.from_space(obs_space)
     results = {}
     rclpy.init(domain_id=args.domain_id)
     try:
         for n_slots in (1, 8):
             sim = subprocess.Popen(
-                [sys.executable, "-m", "sim_node.main", "--ros-args", "-p", f"env_id:={cfg['env_id']}",
-                 "-p", f"num_envs:={n_slots}", "-p", "ros.resend_timeout:=0.0"],
-                env=env, stdout=open(tmp / f"pingpong_sim_{n_slots}.log", "wb"), stderr=subprocess.STDOUT)
+                [
+                    sys.executable,
+                    "-m",
+                    "sim_node.node",
+                    "--ros-args",
+                    "-p",
+                    f"env_id:={cfg.env_id}",
+                    "-p",
+                    f"num_envs:={n_slots}",
+                    "-p",
+                    "ros.resend_timeout:=0.0",
+                ],
+                env=env,
+                stdout=open(tmp / f"pingpong_sim_{n_slots}.log", "wb"),
+                stderr=subprocess.STDOUT,
+            )
             node = rclpy.create_node(f"pingpong_{n_slots}")
             ex = make_executor()
             ex.add_node(node)
-            pairer = rc.StepPairer()
+            pairer = StepPairer()
             count = [0]
             pubs, subs, clients = {}, [], []
             pending_reset = set()
@@ -144,27 +187,45 @@ def pingpong(args, env: dict, tmp: Path) -> dict:
                     pending_reset.add(k)
                     return
                 a = action_space.sample()
-                pubs[k].publish(rc.encode_action(ActionMsg(s.episode, s.t, np.atleast_1d(np.asarray(a, dtype=float)), -1.0, 0.0)))
+                pubs[k].publish(
+                    rc.encode_action(ActionMsg(s.episode, s.t, np.atleast_1d(np.asarray(a, dtype=float)), -1.0, 0.0))
+                )
 
             for k in range(n_slots):
-                pubs[k] = node.create_publisher(Float64MultiArray, slot_topic("env", k, "action"), qos("training"),
-                                                event_callbacks=quiet_events("pub"))
-                subs.append(node.create_subscription(
-                    codec.msg_type, slot_topic("env", k, codec.kind),
-                    lambda m, k=k: handle(k, pairer.add_obs(k, *codec.decode(m))), qos("training"),
-                    event_callbacks=quiet_events("sub")))
-                subs.append(node.create_subscription(
-                    Float64MultiArray, slot_topic("env", k, "step"),
-                    lambda m, k=k: handle(k, pairer.add_record(k, rc.decode_step(m))), qos("training"),
-                    event_callbacks=quiet_events("sub")))
+                pubs[k] = node.create_publisher(
+                    Float64MultiArray,
+                    slot_topic("env", k, "action"),
+                    qos("training"),
+                    event_callbacks=quiet_events("pub"),
+                )
+                subs.append(
+                    node.create_subscription(
+                        codec.msg_type,
+                        slot_topic("env", k, codec.kind),
+                        lambda m, k=k: handle(k, pairer.add_obs(k, *codec.decode(m))),
+                        qos("training"),
+                        event_callbacks=quiet_events("sub"),
+                    )
+                )
+                subs.append(
+                    node.create_subscription(
+                        Float64MultiArray,
+                        slot_topic("env", k, "step"),
+                        lambda m, k=k: handle(k, pairer.add_record(k, rc.decode_step(m))),
+                        qos("training"),
+                        event_callbacks=quiet_events("sub"),
+                    )
+                )
                 clients.append(node.create_client(Trigger, slot_topic("env", k, "reset")))
             try:
                 for c in clients:
                     if not c.wait_for_service(timeout_sec=60):
                         raise SystemExit("ping-pong: sim_node's reset service did not appear")
                 deadline = time.monotonic() + 30
-                while not (all(p.get_subscription_count() for p in pubs.values())
-                           and all(s.get_publisher_count() for s in subs)):
+                while not (
+                    all(p.get_subscription_count() for p in pubs.values())
+                    and all(s.get_publisher_count() for s in subs)
+                ):
                     if time.monotonic() > deadline:
                         raise SystemExit("ping-pong: topics did not match within 30 s")
                     ex.spin_once(timeout_sec=0.05)
@@ -191,7 +252,9 @@ def pingpong(args, env: dict, tmp: Path) -> dict:
             results[f"sim_{n_slots}_slots_steps_per_s"] = rate
             print(f"[ping-pong] sim_node, {n_slots} slot(s): {rate:.0f} lockstep steps/s", flush=True)
         results["raw_round_trips_per_s"] = _raw_pingpong(args, env)
-        print(f"[ping-pong] bare rclpy echo between two processes: {results['raw_round_trips_per_s']:.0f} round trips/s")
+        print(
+            f"[ping-pong] bare rclpy echo between two processes: {results['raw_round_trips_per_s']:.0f} round trips/s"
+        )
     finally:
         rclpy.try_shutdown()
     return results
@@ -222,7 +285,9 @@ def _raw_pingpong(args, env: dict) -> float:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Float64MultiArray
 
-    echo = subprocess.Popen([sys.executable, "-c", _ECHO], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    echo = subprocess.Popen(
+        [sys.executable, "-c", _ECHO], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     node = rclpy.create_node("bench_ping")
     q = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
     count = [0]
@@ -274,9 +339,16 @@ def main(argv=None) -> int:
     env = ros_environment(domain_id=args.domain_id)
     env["PYTHONUNBUFFERED"] = "1"
     result = {
-        "config": args.config, "frames": args.frames, "seed": args.seed, "overrides": args.overrides,
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                    "loadavg_before": os.getloadavg()},
+        "config": args.config,
+        "frames": args.frames,
+        "seed": args.seed,
+        "overrides": args.overrides,
+        "machine": {
+            "cpus": os.cpu_count(),
+            "platform": platform.platform(),
+            "python": platform.python_version(),
+            "loadavg_before": os.getloadavg(),
+        },
         "time": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
     with tempfile.TemporaryDirectory(prefix="ppod_ros_overhead_") as d:

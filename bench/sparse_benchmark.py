@@ -44,14 +44,25 @@ def run_one(config: str, method: str, seed: int, frames: int, out: str, extra: l
     from ppod_ros.core.config import load_config
     from ppod_ros.trainer import train
 
-    overrides = METHODS[method] + [f"seed={seed}", f"total_frames={frames}", f"run_dir={out}/runs/{method}_s{seed}", "log.progress=false", "log.checkpoint_every=0", *extra]
+    overrides = METHODS[method] + [
+        f"seed={seed}",
+        f"total_frames={frames}",
+        f"run_dir={out}/runs/{method}_s{seed}",
+        "log.progress=false",
+        "log.checkpoint_every=0",
+        *extra,
+    ]
     cfg = load_config(config, overrides)
     t0 = time.perf_counter()
     s = train(cfg, log=lambda *_: None)
     res = {"method": method, "seed": seed, "wall_s": time.perf_counter() - t0, "config": config, "overrides": overrides}
     if method == "bc":
-        res.update(final_success=s["success_rate"], final_return=s.get("mean_return"),
-                   curve=[[0, s["success_rate"]], [frames, s["success_rate"]]], live_curve=None)
+        res.update(
+            final_success=s["success_rate"],
+            final_return=s.get("mean_return"),
+            curve=[[0, s["success_rate"]], [frames, s["success_rate"]]],
+            live_curve=None,
+        )
     else:
         res.update(
             final_success=s["success_rate"],
@@ -91,7 +102,12 @@ def summarise(out: Path, methods, seeds, frames: int, level: float) -> dict:
     import matplotlib.pyplot as plt
 
     grid = np.linspace(0, frames, 101)
-    summary = {"machine": f"{platform.machine()}, {os.cpu_count()} cores", "frames": frames, "level": level, "methods": {}}
+    summary = {
+        "machine": f"{platform.machine()}, {os.cpu_count()} cores",
+        "frames": frames,
+        "level": level,
+        "methods": {},
+    }
     fig, (ax, ax_r) = plt.subplots(1, 2, figsize=(12, 4.2))
     for m in methods:
         runs = [json.loads(p.read_text()) for s in seeds if (p := out / f"{m}_s{s}.json").exists()]
@@ -109,7 +125,9 @@ def summarise(out: Path, methods, seeds, frames: int, level: float) -> dict:
         if rets is not None:
             ax_r.plot(grid, rets.mean(0), color=line.get_color(), label=f"{m} ({len(runs)} seeds)")
             ax_r.fill_between(grid, rets.min(0), rets.max(0), alpha=0.2, color=line.get_color())
-        hits = [frames_to(r["curve"], level) if m != "bc" else (0 if r["final_success"] >= level else None) for r in runs]
+        hits = [
+            frames_to(r["curve"], level) if m != "bc" else (0 if r["final_success"] >= level else None) for r in runs
+        ]
         summary["methods"][m] = {
             "seeds": [r["seed"] for r in runs],
             "final_success": [r["final_success"] for r in runs],
@@ -147,7 +165,11 @@ def main() -> None:
     out = args.out or ROOT / "bench" / "results" / Path(args.config).stem
     out.mkdir(parents=True, exist_ok=True)
     # seed-major order: an interrupted benchmark has every method at its first seeds
-    todo = [] if args.summarise_only else [(m, s) for s in args.seeds for m in args.methods if not (out / f"{m}_s{s}.json").exists()]
+    todo = (
+        []
+        if args.summarise_only
+        else [(m, s) for s in args.seeds for m in args.methods if not (out / f"{m}_s{s}.json").exists()]
+    )
     print(f"{len(todo)} runs to do, results in {out}", flush=True)
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         futs = {pool.submit(run_one, args.config, m, s, args.frames, str(out), args.extra): (m, s) for m, s in todo}
@@ -159,7 +181,10 @@ def main() -> None:
             except Exception as exc:  # noqa: BLE001 - report and go on with the other runs
                 print(f"{m} seed {s} failed: {exc!r}", flush=True)
     summary = summarise(out, args.methods, args.seeds, args.frames, args.level)
-    print(f"\n| method | seeds | final success (per seed) | final return (per seed) | frames to {args.level} (per seed) |\n|---|---|---|---|---|")
+    print(
+        f"\n| method | seeds | final success (per seed) | final return (per seed) | frames to {args.level} (per seed) |"
+        "\n|---|---|---|---|---|"
+    )
     for m, r in summary["methods"].items():
         fs = ", ".join(f"{x:.2f}" for x in r["final_success"])
         fr = ", ".join("-" if x is None else f"{x:.2f}" for x in r["final_return"])

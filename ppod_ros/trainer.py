@@ -1,9 +1,10 @@
 """In-process trainer: the same core objects the ROS nodes wrap, wired together with no DDS.
 
 ``ppod train CONFIG [--set group.key=value ...] [--resume]`` reads the same ``ros__parameters``
-file the nodes load. The loop is the step protocol itself: the learner answers steps, each answer
-goes to the slot's current source (a live env or a replayed episode), and the coordinator records
-live episodes and decides each new episode's source.
+file the nodes load, and builds its parts with the same factory (:func:`ppod_ros.experiment.build`).
+The loop is the step protocol itself: the learner answers steps, each answer goes to the slot's
+current source (a live env or a replayed episode), and the coordinator records live episodes and
+decides each new episode's source.
 
 Checkpoints (``run_dir/checkpoint.pt``, every ``log.checkpoint_every`` updates and at the end) hold
 the model, optimiser, counters, every RNG and, when the envs can be pickled, the whole running state
@@ -17,135 +18,48 @@ from __future__ import annotations
 import argparse
 import json
 import pickle
-import random
 import sys
 import time
 from pathlib import Path
 
-import gymnasium as gym
-import numpy as np
-import torch
-
 from ppod_ros.algo.checkpoint import load_checkpoint, save_checkpoint, set_rng_state
-from ppod_ros.core.config import ConfigError, add_override_arguments, effective_replay, load_config, overrides_from_args
 from ppod_ros.algo.learner import Learner
-from ppod_ros.algo.sources import Coordinator, LiveSlot, ReplaySlot
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
-
-
-def set_torch_threads(cfg: dict, obs_space) -> None:
-    """``torch_threads`` 0 (auto): one thread for vector observations (MLP policies, whose tiny
-    matrices only lose from threading and collapse under CPU contention), torch's default for images."""
-    n = int(cfg.get("torch_threads") or 0)
-    if n == 0 and len(obs_space.shape) != 3:
-        n = 1
-    if n > 0:
-        torch.set_num_threads(n)
-
-
-def make_env(cfg: dict):
-    import ppod_ros.envs  # noqa: F401  (registers the project's env ids)
-
-    return gym.make(cfg["env_id"], **(cfg.get("env_kwargs") or {}))
-
-
-def load_demos(store, cfg: dict, log=print) -> int:
-    """Load every bag in ``demo_dir`` into D_R; returns how many were loaded."""
-    from ppod_ros.core.episode import EpisodeFileError, read_episode
-
-    demo_dir = cfg.get("demo_dir") or ""
-    if not demo_dir:
-        return 0
-    path = Path(demo_dir)
-    if not path.is_dir():
-        raise ConfigError(f"demo_dir '{demo_dir}' is not a folder (make demos with `ppod demos make`)")
-    n = 0
-    for f in sorted(path.glob("*.mcap")) + sorted(p for p in path.iterdir() if p.is_dir() and (p / "metadata.yaml").exists()):
-        try:
-            ep = read_episode(f, expect_task=cfg["task"])
-        except EpisodeFileError as exc:
-            log(f"skipping demonstration: {exc}")
-            continue
-        store.add_demo(ep)
-        n += 1
-    return n
+from ppod_ros.algo.sources import LiveSlot, ReplaySlot
+from ppod_ros.core.config import Config, ConfigError, add_override_arguments, load_config, overrides_from_args
+from ppod_ros.experiment import Experiment, build
 
 
 class Trainer:
-    def __init__(self, cfg: dict, log=print):
-        from ppod_ros.algo.replay import ReplayStore
-
+    def __init__(self, cfg: Config, log=print):
         self.cfg = cfg
         self.log = log
-        seed_everything(int(cfg["seed"]))
-        self.run_dir = Path(cfg["run_dir"])
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        self.n = int(cfg["num_envs"])
-        self.envs = [make_env(cfg) for _ in range(self.n)]
-        set_torch_threads(cfg, self.envs[0].observation_space)
-        replay_cfg = effective_replay(cfg)
-        replay_cfg["seed"] = int(cfg["seed"])
-        self.store = ReplayStore(replay_cfg)
-        self.n_demos = load_demos(self.store, cfg, log) if cfg["algo"] in ("ppod", "ppo_bc", "bc", "gail") else 0
-        self.coord = self._coordinator(int(cfg["seed"]))
-        self.learner = Learner(cfg, self.envs[0].observation_space, self.envs[0].action_space, self.n, logger=log)
+        self.exp: Experiment = build(cfg, log=log)
+        self.n = cfg.num_envs
+        self.envs = [self.exp.env() for _ in range(self.n)]
+        self.store = self.exp.store()
+        self.coord = self.exp.coordinator(self.store, self.n)
+        self.learner = self.exp.learner(self.n, logger=log)
         self.learner.on_update = self._on_update
-        self.lives = [LiveSlot(env, seed=int(cfg["seed"]) * 1000 + i) for i, env in enumerate(self.envs)]
+        # Same seeding as sim_node: slot k gets seed * 1000 + k.
+        self.lives = [LiveSlot(env, seed=cfg.seed * 1000 + i) for i, env in enumerate(self.envs)]
         self.sources: list = [None] * self.n
         self.msgs: dict = {}
-        self.writer = None
-        if cfg["log"]["tensorboard"]:
-            from torch.utils.tensorboard import SummaryWriter
-
-            self.writer = SummaryWriter(str(self.run_dir / "tb"))
-        self.history: list[dict] = []
+        self.logger = self.exp.run_logger(save_checkpoint=self.save_checkpoint)
         self._progress = None
-        self.gail = None
-        if cfg["algo"] == "gail":
-            from ppod_ros.algo.gail import Discriminator
-
-            if not self.store.stats().get("dr_size", self.n_demos):
-                raise ConfigError("algo gail needs demonstrations (demo_dir)")
-            self.gail = Discriminator(self.learner.obs_shape, self.learner.obs_dtype, self.envs[0].action_space, cfg["gail"])
-            self._expert = self._expert_batch()
-            self.learner.reward_transform = self._gail_rewards
-
-    def _gail_rewards(self, storage) -> None:
-        """GAIL: fit the discriminator on expert vs. this rollout's (s, a), then let its reward
-        -log(1 - D(s, a)) replace the env reward in the rollout before returns are computed."""
-        from ppod_ros.algo.gail import relabel_rewards
-
-        g = self.cfg["gail"]
-        T, N = storage.num_steps, storage.num_envs
-        pol_obs = storage.obs.reshape(T * N, *storage.obs_shape)
-        pol_act = storage.actions.reshape(T * N, storage.action_dim)
-        self.gail_loss = self.gail.fit(self._expert[0], self._expert[1], pol_obs, pol_act, epochs=int(g["epochs"]), batch_size=int(g["batch_size"]))
-        relabel_rewards(storage, self.gail)
-
-    def _coordinator(self, seed: int) -> Coordinator:
-        c = self.cfg
-        return Coordinator(self.store, self.n, seed=seed, task=c["task"], window=int(c["log"]["window"]), add_successes=bool(c["replay"]["add_successes"]))
 
     # -- episodes ---------------------------------------------------------------------------
     def _start(self, slot: int):
         d = self.coord.next_source(slot)
-        src = self.lives[slot] if d.kind == "live" else ReplaySlot(d.episode)
+        src: LiveSlot | ReplaySlot
+        if d.kind == "live":
+            src = self.lives[slot]
+        else:
+            assert d.episode is not None, "a replay decision carries its episode"
+            src = ReplaySlot(d.episode)
         self.sources[slot] = src
         msg = src.start()
         self.coord.observe_step(slot, msg)
         return msg
-
-    def _expert_batch(self):
-        """Stacked (obs, action) pairs of every demonstration, for the GAIL discriminator."""
-        from ppod_ros.algo.bc import demo_sequences
-
-        seqs = demo_sequences(self.store.demos(), self.learner.k)
-        return np.concatenate([o for o, _ in seqs]), np.concatenate([a for _, a in seqs])
 
     # -- loop -------------------------------------------------------------------------------
     def run(self) -> dict:
@@ -173,54 +87,43 @@ class Trainer:
         self.save_checkpoint()
         summary = self.summary()
         summary["wall_s"] = time.perf_counter() - t0
-        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-        if self.writer is not None:
-            self.writer.close()
+        self.logger.write_summary(summary)
+        self.logger.close()
+        summary["history"] = self.logger.history
         return summary
 
     def summary(self) -> dict:
         s = self.coord.stats()
         s.update(self.learner.stats())
-        s["history"] = self.history
         return s
 
+    @property
+    def history(self) -> list[dict]:
+        return self.logger.history
+
     def _on_update(self, learner: Learner) -> None:
-        s = self.coord.stats()
-        row = {
-            "update": learner.updates,
-            "frames": learner.frames,
-            "live_frames": s["live_frames"],
-            "fps": learner.fps,
-            "success_rate": s["success_rate"],
-            "mean_return": s["mean_return"],
-            "rho": s.get("rho", 0.0),
-            "phi": s.get("phi", 0.0),
-            "dr_size": s.get("dr_size", 0),
-            "dv_size": s.get("dv_size", 0),
-        }
-        row.update({k: float(v) for k, v in learner.last_update_stats.items()})
-        self.history.append(row)
-        if self.writer is not None:
-            for k, v in row.items():
-                if k not in ("update", "frames") and v == v:  # skip NaN
-                    self.writer.add_scalar(f"train/{k}", v, learner.frames)
+        row = self.logger.record(learner, self.coord.stats())
         if self._progress is not None:
             self._progress.update(self._task, completed=learner.frames, stats=self._stats_text(row))
-        every = int(self.cfg["log"]["checkpoint_every"])
-        if every > 0 and learner.updates % every == 0:
-            self.save_checkpoint()
 
     @staticmethod
     def _stats_text(row: dict) -> str:
         return (
             f"{row['fps']:7.0f} fps  return {row['mean_return']:8.3f}  success {row['success_rate']:5.2f}"
-            f"  rho {row['rho']:.3f} phi {row['phi']:.3f}  |D_R| {row['dr_size']} |D_V| {row['dv_size']}"
+            f"  rho {row['rho']:.3f} phi {row['phi']:.3f}  |D_R| {row['dr_size']:.0f} |D_V| {row['dv_size']:.0f}"
         )
 
     def _open_progress(self):
-        if not self.cfg["log"]["progress"]:
+        if not self.cfg.log.progress:
             return
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
         self._progress = Progress(
             TextColumn("[bold]{task.description}"),
@@ -233,7 +136,7 @@ class Trainer:
         )
         self._progress.start()
         self._task = self._progress.add_task(
-            f"{self.cfg['algo']} {self.cfg['task']}", total=self.learner.total_frames, completed=self.learner.frames, stats=""
+            f"{self.cfg.algo} {self.cfg.task}", total=self.learner.total_frames, completed=self.learner.frames, stats=""
         )
 
     def _close_progress(self):
@@ -243,41 +146,68 @@ class Trainer:
 
     # -- checkpoints ------------------------------------------------------------------------
     def save_checkpoint(self) -> Path:
-        self.store.save(self.run_dir / "replay")
+        self.store.save(self.exp.store_dir)
         try:
             world = pickle.dumps((self.envs, self.lives, self.sources, self.coord, self.msgs))
         except Exception:  # noqa: BLE001 - envs with C handles (Box2D, PyBullet) cannot be pickled
             world = None
-        extra = {"gail": self.gail.state_dict()} if self.gail is not None else {}
-        return save_checkpoint(self.run_dir / "checkpoint.pt", self.learner, self.history, world, **extra)
+        gail = self.learner.reward_transform
+        extra = {"gail": gail.state_dict()} if gail is not None else {}
+        return save_checkpoint(self.exp.checkpoint_path, self.learner, self.logger.history, world, **extra)
 
     def load_checkpoint(self) -> None:
-        from ppod_ros.algo.replay import ReplayStore
-
-        path = self.run_dir / "checkpoint.pt"
+        path = self.exp.checkpoint_path
         if not path.exists():
             raise ConfigError(f"--resume: no checkpoint at {path}")
         state = load_checkpoint(path, self.learner)
-        self.history = list(state.get("history", []))
-        if self.gail is not None and "gail" in state:
-            self.gail.load_state_dict(state["gail"])
+        self.logger.history[:] = list(state.get("history", []))
+        gail = self.learner.reward_transform
+        if gail is not None and "gail" in state:
+            gail.load_state_dict(state["gail"])
         if state["world"] is not None:
             self.envs, self.lives, self.sources, self.coord, self.msgs = pickle.loads(state["world"])
             self.store = self.coord.store
         else:
-            replay_cfg = effective_replay(self.cfg)
-            replay_cfg["seed"] = int(self.cfg["seed"])
-            self.store = ReplayStore.load(self.run_dir / "replay", replay_cfg)
-            self.coord = self._coordinator(int(self.cfg["seed"]) + self.learner.updates)
+            self.store = self.exp.store(resume=True)
+            self.coord = self.exp.coordinator(self.store, self.n, seed=self.cfg.seed + self.learner.updates)
             self.learner.drop_in_flight()  # episodes restart
             self.msgs = {}
         set_rng_state(state["rng"])
 
 
-def train(cfg: dict, resume: bool = False, log=print) -> dict:
-    if cfg["algo"] == "bc":
-        from ppod_ros.algo.bc import train_bc
+def train_bc(cfg: Config, log=print) -> dict:
+    """Behaviour cloning on the demonstrations only, then an evaluation on the live env."""
+    import torch
 
+    from ppod_ros.algo.bc import evaluate_policy, fit_bc
+
+    exp = build(cfg, log=log)
+    demos = exp.store().demos()
+    env = exp.env()
+    learner = exp.learner(1)
+    t0 = time.perf_counter()
+    b = cfg.bc
+    losses = fit_bc(learner, demos, b.epochs, b.lr, b.batch_size, cfg.seed)
+    res = evaluate_policy(
+        learner, env, b.eval_episodes, seed=10_000 + cfg.seed, success_threshold=cfg.replay.success_threshold
+    )
+    res.update(
+        demos=len(demos),
+        final_bc_loss=losses[-1] if losses else float("nan"),
+        wall_s=time.perf_counter() - t0,
+        frames=0,
+    )
+    exp.run_dir.mkdir(parents=True, exist_ok=True)
+    torch.save({"model": learner.model.state_dict()}, exp.run_dir / "bc_model.pt")
+    (exp.run_dir / "summary.json").write_text(json.dumps(res, indent=2))
+    log(f"BC on {len(demos)} demos: success {res['success_rate']:.2f}, return {res['mean_return']:.3f}")
+    return res
+
+
+def train(cfg: Config, resume: bool = False, log=print) -> dict:
+    from ppod_ros.core.registry import algorithm
+
+    if not algorithm(cfg.algo).online:
         return train_bc(cfg, log=log)
     trainer = Trainer(cfg, log=log)
     if resume:
@@ -286,7 +216,9 @@ def train(cfg: dict, resume: bool = False, log=print) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="ppod train", description="Train in one process (no ROS) from a ros__parameters config file.")
+    ap = argparse.ArgumentParser(
+        prog="ppod train", description="Train in one process (no ROS) from a ros__parameters config file."
+    )
     ap.add_argument("config", help="config/*.yaml (the same file the ROS nodes load)")
     add_override_arguments(ap)
     ap.add_argument("--resume", action="store_true", help="continue from run_dir/checkpoint.pt")
@@ -304,6 +236,17 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"ppod train: {exc}", file=sys.stderr)
         return 2
-    keys = ("frames", "updates", "success_rate", "mean_return", "live_episodes", "rho", "phi", "dr_size", "dv_size", "wall_s")
+    keys = (
+        "frames",
+        "updates",
+        "success_rate",
+        "mean_return",
+        "live_episodes",
+        "rho",
+        "phi",
+        "dr_size",
+        "dv_size",
+        "wall_s",
+    )
     print(json.dumps({k: summary.get(k) for k in keys}, indent=2, default=float))
     return 0

@@ -68,8 +68,15 @@ class NodeProc:
         self.cmd = cmd
         self.log_path = log
         self._log = open(log, "wb")
-        self.proc = subprocess.Popen(cmd, env=env, stdout=self._log, stderr=subprocess.STDOUT,
-                                     stdin=subprocess.DEVNULL, cwd=cwd, start_new_session=True)
+        self.proc = subprocess.Popen(
+            cmd,
+            env=env,
+            stdout=self._log,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            cwd=cwd,
+            start_new_session=True,
+        )
 
     @property
     def pid(self) -> int:
@@ -91,8 +98,10 @@ class NodeProc:
             time.sleep(0.1)
         out = self.output()
         if text not in out:
-            raise AssertionError(f"'{text}' not in the output of {' '.join(self.cmd[:4])} within {timeout} s "
-                                 f"(exit code {self.proc.poll()}):\n{out[-4000:]}")
+            raise AssertionError(
+                f"'{text}' not in the output of {' '.join(self.cmd[:4])} within {timeout} s "
+                f"(exit code {self.proc.poll()}):\n{out[-4000:]}"
+            )
         return out
 
     def alive(self) -> bool:
@@ -178,8 +187,9 @@ class RosHelper:
             if dead or time.monotonic() > deadline:
                 text = what() if callable(what) else what
                 if dead:
-                    logs = "\n".join(f"--- {' '.join(p.cmd[1:3])} exited with {p.proc.poll()}:\n{p.output()[-3000:]}"
-                                     for p in dead)
+                    logs = "\n".join(
+                        f"--- {' '.join(p.cmd[1:3])} exited with {p.proc.poll()}:\n{p.output()[-3000:]}" for p in dead
+                    )
                     raise AssertionError(f"a process died while waiting for {text}\n{logs}")
                 raise AssertionError(f"timed out after {timeout} s waiting for {text}")
             self.executor.spin_once(timeout_sec=0.05)

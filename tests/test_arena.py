@@ -9,8 +9,17 @@ import numpy as np
 import pybullet as p
 import pytest
 
-from ppod_ros.envs.arena import (ACTION_MEANINGS, TASKS, ArenaEnv, action_index, arena_spec,
-                                 make_arena, parse_task, task_name, to_spec)
+from ppod_ros.envs.arena import (
+    ACTION_MEANINGS,
+    TASKS,
+    ArenaEnv,
+    action_index,
+    arena_spec,
+    make_arena,
+    parse_task,
+    task_name,
+    to_spec,
+)
 
 # DESIGN.md section 5, typed in again here (not imported) so that the test checks the implementation:
 # goal-block x, other-block x, ramp x, boxes, box mode, agent spawn (x0, x1, z0, z1), time limit.
@@ -202,10 +211,12 @@ def test_seeding_is_reproducible():
 
 # -- observations, actions, API -------------------------------------------------------------------
 def test_observation_shape_dtype_and_content():
-    for task, reduced, res, shape in (("one_box_easy", False, None, (84, 84, 3)),
-                                      ("one_box_hard", True, None, (64, 64, 3)),
-                                      ("two_boxes_hard", True, 48, (48, 48, 3)),
-                                      ("two_boxes_easy", False, (36, 60), (36, 60, 3))):
+    for task, reduced, res, shape in (
+        ("one_box_easy", False, None, (84, 84, 3)),
+        ("one_box_hard", True, None, (64, 64, 3)),
+        ("two_boxes_hard", True, 48, (48, 48, 3)),
+        ("two_boxes_easy", False, (36, 60), (36, 60, 3)),
+    ):
         env = ArenaEnv(task, reduced=reduced, resolution=res)
         try:
             obs, info = env.reset(seed=0)
@@ -220,8 +231,10 @@ def test_observation_shape_dtype_and_content():
     env = ArenaEnv("one_box_easy", reduced=True)
     try:
         sp = env.arena
-        obs, _ = env.reset(seed=0, options=dict(agent=(sp.other_block.center[0], sp.row_y, math.pi,
-                                                       sp.block_height + sp.agent.half_height)))
+        obs, _ = env.reset(
+            seed=0,
+            options=dict(agent=(sp.other_block.center[0], sp.row_y, math.pi, sp.block_height + sp.agent.half_height)),
+        )
         r, g, b = (obs[..., k].astype(int) for k in range(3))
         assert ((g > 90) & (g > 3 * r) & (g > 3 * b)).sum() > 50
     finally:
@@ -305,8 +318,9 @@ def test_pushed_box_bridges_the_gap(reduced):
         assert b[0] == pytest.approx(gx, abs=0.05) and abs(b[1] - sp.row_y) < sp.box_half[1]
         # it stays there, and the agent can cross it from the other block to the goal
         placed = b.copy()
-        _, info = env.reset(seed=0, options=dict(agent=_on_block(sp, sp.other_block.center[0]),
-                                                 boxes=[tuple(placed[:2])]))
+        _, info = env.reset(
+            seed=0, options=dict(agent=_on_block(sp, sp.other_block.center[0]), boxes=[tuple(placed[:2])])
+        )
         lowest, te = info["agent_pos"][2], False
         for _ in range(100):
             _, r, te, _, info = env.step(FWD)
@@ -340,8 +354,9 @@ def test_no_way_to_the_goal_without_a_bridge(task, reduced):
             assert not te
         # 3. from the floor the blocks cannot be climbed: drive into the goal block's face
         gb = sp.goal_block
-        _, info = env.reset(seed=0, options=dict(agent=(sp.goal_center[0], gb.y0 - 1.5 * sp.scale, math.pi / 2),
-                                                 boxes=far))
+        _, info = env.reset(
+            seed=0, options=dict(agent=(sp.goal_center[0], gb.y0 - 1.5 * sp.scale, math.pi / 2), boxes=far)
+        )
         for _ in range(60):
             _, r, te, _, info = env.step(FWD)
             assert not te
@@ -354,8 +369,9 @@ def test_ramp_leads_up_to_the_other_block():
     env = _env("two_boxes_hard", True)
     try:
         sp = env.arena
-        _, info = env.reset(seed=0, options=dict(agent=(sp.ramp.x1 + 1.0 * sp.scale, sp.row_y, math.pi),
-                                                 boxes=_far_boxes(sp, 2)))
+        _, info = env.reset(
+            seed=0, options=dict(agent=(sp.ramp.x1 + 1.0 * sp.scale, sp.row_y, math.pi), boxes=_far_boxes(sp, 2))
+        )
         zs = []
         while info["agent_pos"][0] > sp.other_block.center[0]:
             _, _, _, _, info = env.step(FWD)
@@ -370,10 +386,13 @@ def test_no_tunnelling_and_nothing_flies_off():
     env = _env("one_box_hard", True)
     try:
         sp = env.arena
-        S, r = sp.size, sp.agent.radius
+        S = sp.size
         # full speed into the walls, also pushing a box into one
-        for agent, boxes in (((S / 2, S / 2, 0.0), [(2.0, 18.0)]), ((S / 2, 3.0, -math.pi / 2), [(5.0, 15.0)]),
-                             ((S - 5.0, 5.0, 0.0), [(S - 3.0, 5.0)])):
+        for agent, boxes in (
+            ((S / 2, S / 2, 0.0), [(2.0, 18.0)]),
+            ((S / 2, 3.0, -math.pi / 2), [(5.0, 15.0)]),
+            ((S - 5.0, 5.0, 0.0), [(S - 3.0, 5.0)]),
+        ):
             _, info = env.reset(seed=0, options=dict(agent=agent, boxes=boxes))
             for _ in range(60):
                 _, _, _, _, info = env.step(FWD)
@@ -408,8 +427,9 @@ def test_agent_can_fall_into_the_gap():
     try:
         sp = env.arena
         g0, g1 = sp.gaps[0]
-        _, info = env.reset(seed=0, options=dict(agent=((g0 + g1) / 2, sp.row_y, 0.0, sp.block_height + 1.0),
-                                                 boxes=_far_boxes(sp, 2)))
+        _, info = env.reset(
+            seed=0, options=dict(agent=((g0 + g1) / 2, sp.row_y, 0.0, sp.block_height + 1.0), boxes=_far_boxes(sp, 2))
+        )
         for _ in range(20):
             _, _, _, _, info = env.step(NONE)
         assert info["agent_pos"][2] == pytest.approx(sp.agent.half_height, abs=0.05)
@@ -438,8 +458,7 @@ def test_time_discount_option():
     try:
         sp = env.arena
         gx = sum(sp.gaps[0]) / 2
-        _, info = env.reset(seed=0, options=dict(agent=_on_block(sp, sp.other_block.center[0]),
-                                                 boxes=[(gx, sp.row_y)]))
+        _, info = env.reset(seed=0, options=dict(agent=_on_block(sp, sp.other_block.center[0]), boxes=[(gx, sp.row_y)]))
         te = False
         while not te:
             _, r, te, tr, info = env.step(FWD)

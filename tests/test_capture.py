@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ppod_ros.tools.capture import KEY_BINDINGS, DemoWriter, ShadowTeleop, key_to_twist
-from ppod_ros.core.config import load_config
-from ppod_ros.core.episode import read_episode
-from ppod_ros.core.protocol import ActionMsg
 from ppod_ros.algo.sources import LiveSlot
+from ppod_ros.core.config import load_config
+from ppod_ros.core.protocol import ActionMsg
+from ppod_ros.io.bags import read_episode
+from ppod_ros.tools.capture import KEY_BINDINGS, DemoWriter, ShadowTeleop, key_to_twist
 
 ROOT = Path(__file__).resolve().parents[1]
 MINI = str(ROOT / "config" / "one_box_easy_mini.yaml")
@@ -79,7 +79,7 @@ def _drive(cfg, shadow, slot_seed):
     """A stand-in simulator (LiveSlot on its own env) driven by the shadow's twists, as sim_node's
     realtime mode would be with no missed deadline."""
     from ppod_ros.envs.teleop import twist_to_action
-    from ppod_ros.ros.environment import make_env
+    from ppod_ros.experiment import make_env
 
     env = make_env(cfg)
     slot = LiveSlot(env, seed=slot_seed)
@@ -100,9 +100,9 @@ def test_shadow_teleop_reproduces_the_shipped_demo_and_detects_a_different_sim()
     pytest.importorskip("pybullet")
     cfg = load_config(MINI)
     demo = read_episode(ROOT / "ppod_ros/data/demos/one_box_easy_mini/demo_000.mcap")
-    assert demo.meta["seed"] == int(cfg["seed"]) * 1000  # slot 0 of a fresh simulator
+    assert demo.meta["seed"] == cfg.seed * 1000  # slot 0 of a fresh simulator
     shadow = ShadowTeleop(cfg, slot=0)
-    msgs = _drive(cfg, shadow, slot_seed=int(cfg["seed"]) * 1000)
+    msgs = _drive(cfg, shadow, slot_seed=cfg.seed * 1000)
     shadow.close()
     assert msgs[-1].terminated and msgs[-1].reward > 0
     assert np.array_equal([m.action[0] for m in msgs[1:]], demo.actions[:, 0])
@@ -116,10 +116,16 @@ def test_shadow_teleop_reproduces_the_shipped_demo_and_detects_a_different_sim()
 
 def test_record_refuses_bad_arguments(tmp_path):
     def run(*args):
-        return subprocess.run([sys.executable, "-m", "ppod_ros.tools.cli", "demos", "record", *args],
-                              capture_output=True, text=True, timeout=120)
+        return subprocess.run(
+            [sys.executable, "-m", "ppod_ros.tools.cli", "demos", "record", *args],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
 
-    r = run("--config", str(ROOT / "config" / "sparse_lunar_lander.yaml"), "--out", str(tmp_path), "--teleop", "scripted")
+    r = run(
+        "--config", str(ROOT / "config" / "sparse_lunar_lander.yaml"), "--out", str(tmp_path), "--teleop", "scripted"
+    )
     assert r.returncode == 2 and "arena tasks only" in r.stderr
     r = run("--config", str(ROOT / "config" / "nope.yaml"), "--out", str(tmp_path))
     assert r.returncode == 2 and "no such config file" in r.stderr
@@ -134,14 +140,47 @@ def test_record_over_ros_with_the_scripted_teleop(node_procs, ros_env, ros_domai
     successful demonstrations, valid bags, and the recorded actions replayed in-process from the
     recorded seed give the recorded observations."""
     pytest.importorskip("pybullet")
-    from ppod_ros.ros.environment import make_env
+    from ppod_ros.experiment import make_env
 
-    sim = node_procs("sim_node.main", "--params-file", MINI, "-p", "num_envs:=1",
-                     "-p", "ros.mode:=realtime", "-p", "ros.rate_hz:=10.0")
+    sim = node_procs(
+        "sim_node.node",
+        "--params-file",
+        MINI,
+        "-p",
+        "num_envs:=1",
+        "-p",
+        "ros.mode:=realtime",
+        "-p",
+        "ros.rate_hz:=10.0",
+    )
     out = tmp_path / "captured"
-    r = subprocess.run([sys.executable, "-m", "ppod_ros.tools.cli", "demos", "record", "--config", MINI,
-                        "--out", str(out), "--teleop", "scripted", "--n", "2", "--pause", "0.2", "--timeout", "60",
-                        "--domain-id", str(ros_domain)], env=ros_env, capture_output=True, text=True, timeout=240)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ppod_ros.tools.cli",
+            "demos",
+            "record",
+            "--config",
+            MINI,
+            "--out",
+            str(out),
+            "--teleop",
+            "scripted",
+            "--n",
+            "2",
+            "--pause",
+            "0.2",
+            "--timeout",
+            "60",
+            "--domain-id",
+            str(ros_domain),
+        ],
+        env=ros_env,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert r.returncode == 0, f"{r.stdout}\n{r.stderr}\n{sim.output()}"
     assert "2 episode(s) written" in r.stdout
     bags = sorted(out.glob("demo_*.mcap"))
@@ -161,9 +200,29 @@ def test_record_over_ros_with_the_scripted_teleop(node_procs, ros_env, ros_domai
 
 @pytest.mark.ros
 def test_record_without_a_simulator_gives_up_with_a_message(ros_env, ros_domain, tmp_path):
-    r = subprocess.run([sys.executable, "-m", "ppod_ros.tools.cli", "demos", "record", "--config", MINI,
-                        "--out", str(tmp_path), "--teleop", "none", "--timeout", "2", "--domain-id", str(ros_domain)],
-                       env=ros_env, capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ppod_ros.tools.cli",
+            "demos",
+            "record",
+            "--config",
+            MINI,
+            "--out",
+            str(tmp_path),
+            "--teleop",
+            "none",
+            "--timeout",
+            "2",
+            "--domain-id",
+            str(ros_domain),
+        ],
+        env=ros_env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2 and "no simulator answers env0/reset" in r.stdout
     assert not any(tmp_path.iterdir())
 
@@ -171,11 +230,30 @@ def test_record_without_a_simulator_gives_up_with_a_message(ros_env, ros_domain,
 @pytest.mark.ros
 def test_record_against_a_lockstep_sim_stops_with_a_hint(node_procs, ros_env, ros_domain, tmp_path):
     """A simulator in lockstep mode publishes s_0 and then waits for an action that never comes."""
-    node_procs("sim_node.main", "-p", "env_id:=ppod_ros/Corridor-v0", "-p", "num_envs:=1")
-    r = subprocess.run([sys.executable, "-m", "ppod_ros.tools.cli", "demos", "record", "--config",
-                        str(ROOT / "config" / "test_corridor.yaml"), "--out", str(tmp_path / "out"), "--teleop", "none",
-                        "--timeout", "3", "--domain-id", str(ros_domain)],
-                       env=ros_env, capture_output=True, text=True, timeout=120)
+    node_procs("sim_node.node", "-p", "env_id:=ppod_ros/Corridor-v0", "-p", "num_envs:=1")
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ppod_ros.tools.cli",
+            "demos",
+            "record",
+            "--config",
+            str(ROOT / "config" / "test_corridor.yaml"),
+            "--out",
+            str(tmp_path / "out"),
+            "--teleop",
+            "none",
+            "--timeout",
+            "3",
+            "--domain-id",
+            str(ros_domain),
+        ],
+        env=ros_env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 1, f"{r.stdout}\n{r.stderr}"
     assert "episode 1 started" in r.stdout and "is sim_node in ros.mode realtime?" in r.stdout
     assert not (tmp_path / "out").exists()

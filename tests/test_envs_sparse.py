@@ -13,7 +13,7 @@ import pytest
 
 import ppod_ros.envs as envs
 from ppod_ros.envs.scripted import reacher_ik_angles
-from ppod_ros.envs.sparse import SparseLunarLander, SparseReacher
+from ppod_ros.envs.sparse import SparseLunarLander
 
 
 # -- registration ---------------------------------------------------------------------------------
@@ -39,8 +39,7 @@ def test_module_colon_id_form_in_fresh_interpreter():
         "    e = gym.make(i); o, _ = e.reset(seed=0); e.close()\n"
         "print('OK', o.dtype)\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], env=dict(os.environ),
-                         capture_output=True, text=True, timeout=60)
+    out = subprocess.run([sys.executable, "-c", code], env=dict(os.environ), capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert "OK" in out.stdout
 
@@ -53,8 +52,7 @@ def _lander_env(**kw) -> SparseLunarLander:
 def _place_on_pad(env: SparseLunarLander, drop: float = 0.02) -> None:
     """Move lander + legs (rigidly) so the feet hang `drop` above the pad centre, at rest."""
     bodies = [env.lander, *env.legs]
-    min_y = min((leg.transform * v)[1] for leg in env.legs for f in leg.fixtures
-                for v in f.shape.vertices)
+    min_y = min((leg.transform * v)[1] for leg in env.legs for f in leg.fixtures for v in f.shape.vertices)
     dx = 0.5 * (env.helipad_x1 + env.helipad_x2) - env.lander.position[0]
     dy = env.helipad_y - min_y + drop
     for b in bodies:

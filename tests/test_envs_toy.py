@@ -187,9 +187,12 @@ def test_memory_cue_deterministic_per_seed():
 def test_memory_cue_image_fits_nature_cnn():
     torch = pytest.importorskip("torch")
     cnn = torch.nn.Sequential(
-        torch.nn.Conv2d(12, 32, 8, stride=4), torch.nn.ReLU(),
-        torch.nn.Conv2d(32, 64, 4, stride=2), torch.nn.ReLU(),
-        torch.nn.Conv2d(64, 64, 3, stride=1), torch.nn.ReLU(),
+        torch.nn.Conv2d(12, 32, 8, stride=4),
+        torch.nn.ReLU(),
+        torch.nn.Conv2d(32, 64, 4, stride=2),
+        torch.nn.ReLU(),
+        torch.nn.Conv2d(64, 64, 3, stride=1),
+        torch.nn.ReLU(),
     )
     obs, _ = MemoryCue().reset(seed=0)
     x = torch.zeros(1, 12, *obs.shape[:2])  # 4 stacked frames

@@ -8,16 +8,9 @@ import numpy as np
 import pytest
 
 from ppod_ros.core import wire
-from ppod_ros.core.episode import (
-    Episode,
-    EpisodeFileError,
-    EpisodeRecorder,
-    episode_to_steps,
-    read_episode,
-    read_episode_info,
-    write_episode,
-)
+from ppod_ros.core.episode import Episode, EpisodeRecorder, episode_to_steps
 from ppod_ros.core.protocol import ActionMsg, StepMsg
+from ppod_ros.io.bags import EpisodeFileError, read_episode, read_episode_info, write_episode
 
 FIELDS = ("obs", "actions", "rewards", "terminated", "truncated", "logps", "values")
 
@@ -39,9 +32,16 @@ def make_episode(T=12, kind="image", act_dim=1, seed=0, hw=(8, 10), terminal="te
         (term if terminal == "terminated" else trunc)[-1] = True
     values = rng.normal(size=T + 1)
     values[[min(1, T), T]] = np.nan
-    return Episode(obs=obs, actions=actions, rewards=rewards, terminated=term, truncated=trunc,
-                   logps=rng.normal(size=T), values=values,
-                   meta={"task": "unit", "seed": 7, "success": True, "source": "demo", "note": [1, "x"], "nan": float("nan")})
+    return Episode(
+        obs=obs,
+        actions=actions,
+        rewards=rewards,
+        terminated=term,
+        truncated=trunc,
+        logps=rng.normal(size=T),
+        values=values,
+        meta={"task": "unit", "seed": 7, "success": True, "source": "demo", "note": [1, "x"], "nan": float("nan")},
+    )
 
 
 def assert_same(a: Episode, b: Episode, meta=True):
@@ -59,8 +59,16 @@ def assert_same(a: Episode, b: Episode, meta=True):
 
 # --- wire layouts ------------------------------------------------------------------------------
 def test_wire_step_action_state_roundtrip():
-    s = StepMsg(episode=123, t=4, obs=None, reward=-0.5, terminated=False, truncated=True,
-                action=np.array([2.0, -1.5]), logp=-0.25)
+    s = StepMsg(
+        episode=123,
+        t=4,
+        obs=None,
+        reward=-0.5,
+        terminated=False,
+        truncated=True,
+        action=np.array([2.0, -1.5]),
+        logp=-0.25,
+    )
     d = wire.encode_step(s)
     assert d.dtype == np.float64 and d.tolist() == [123, 4, -0.5, 0, 1, -0.25, 2.0, -1.5]
     assert [wire.STEP_INDEX[k] for k in wire.STEP_FIELDS] == list(range(wire.STEP_HEADER))
@@ -82,8 +90,17 @@ def test_wire_step_action_state_roundtrip():
     assert "| `step` |" in wire.markdown_table()
 
 
-@pytest.mark.parametrize("bad", [[1.0, 2.0], [0, 1, 0, 0, 0, 0], [1, -1, 0, 0, 0, 0], [1.5, 1, 0, 0, 0, 0],
-                                 [1, 1, 0, 0.5, 0, 0], [np.nan, 1, 0, 0, 0, 0]])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        [1.0, 2.0],
+        [0, 1, 0, 0, 0, 0],
+        [1, -1, 0, 0, 0, 0],
+        [1.5, 1, 0, 0, 0, 0],
+        [1, 1, 0, 0.5, 0, 0],
+        [np.nan, 1, 0, 0, 0, 0],
+    ],
+)
 def test_wire_rejects_malformed(bad):
     with pytest.raises(wire.WireError):
         wire.decode_step(np.asarray(bad, dtype=np.float64))
@@ -99,14 +116,17 @@ def test_image_from_bytes_handles_row_padding():
 
 
 def test_fast_float_array_decoder_matches_rosbags():
-    from ppod_ros.core.episode import _f64_data, _typestore
+    from ppod_ros.io.bags import _f64_data, _typestore
 
     ts = _typestore()
     F = ts.types["std_msgs/msg/Float64MultiArray"]
     L = ts.types["std_msgs/msg/MultiArrayLayout"]
     D = ts.types["std_msgs/msg/MultiArrayDimension"]
     for data in (np.zeros(0), np.array([1.0]), np.array([np.nan, -0.0, 1e300, 7.0])):
-        for layout in (L(dim=[], data_offset=0), L(dim=[D(label="x", size=data.size, stride=data.size)], data_offset=0)):
+        for layout in (
+            L(dim=[], data_offset=0),
+            L(dim=[D(label="x", size=data.size, stride=data.size)], data_offset=0),
+        ):
             raw = bytes(ts.serialize_cdr(F(layout=layout, data=data), "std_msgs/msg/Float64MultiArray"))
             assert np.array_equal(_f64_data(raw, ts.deserialize_cdr), data, equal_nan=True)
 
@@ -127,8 +147,11 @@ def test_roundtrip_exact(tmp_path, kind, form):
         counts = {c.topic: c.msgcount for c in r.connections}
         stamps = [ts for _, ts, _ in r.messages()]
     obs_topic = wire.TOPIC_IMAGE if kind == "image" else wire.TOPIC_STATE
-    assert topics == {obs_topic: wire.TOPIC_TYPES[obs_topic], "step": wire.MSGTYPE_FLOAT_ARRAY,
-                      "action": wire.MSGTYPE_FLOAT_ARRAY}
+    assert topics == {
+        obs_topic: wire.TOPIC_TYPES[obs_topic],
+        "step": wire.MSGTYPE_FLOAT_ARRAY,
+        "action": wire.MSGTYPE_FLOAT_ARRAY,
+    }
     assert set(counts.values()) == {len(ep) + 1}
     assert all(b > a for a, b in zip(stamps, stamps[1:]))  # strictly monotonic
     info = read_episode_info(p)
@@ -140,7 +163,7 @@ def test_roundtrip_exact(tmp_path, kind, form):
 def test_image_messages_carry_the_step_key(tmp_path):
     from rosbags.rosbag2 import Reader
 
-    from ppod_ros.core.episode import _typestore
+    from ppod_ros.io.bags import _typestore
 
     ep = make_episode(T=4)
     p = write_episode(tmp_path / "e.mcap", ep, uid=4242)
@@ -223,7 +246,7 @@ def test_corrupted_bag_rejected(tmp_path, compress):
     p = write_episode(tmp_path / "c.mcap", make_episode(T=30), compress=compress)
     data = bytearray(p.read_bytes())
     mid = len(data) // 2
-    data[mid:mid + 16] = b"\x5a" * 16
+    data[mid : mid + 16] = b"\x5a" * 16
     p.write_bytes(bytes(data))
     with pytest.raises(EpisodeFileError, match="corrupt") as ei:
         read_episode(p)
@@ -237,7 +260,7 @@ def test_corruption_anywhere_raises_episode_file_error_only(tmp_path):
     positions = list(rng.integers(0, len(data) - 8, 40)) + [0, 9, len(data) - 30, len(data) - 8]
     for i, pos in enumerate(positions):
         bad = bytearray(data)
-        bad[pos:pos + 8] = rng.integers(0, 256, 8, dtype=np.uint8).tobytes()
+        bad[pos : pos + 8] = rng.integers(0, 256, 8, dtype=np.uint8).tobytes()
         p = tmp_path / f"bad{i}.mcap"
         p.write_bytes(bytes(bad))
         try:
@@ -251,14 +274,18 @@ def _raw_bag(path, topics, n_obs, n_steps, uid_of=lambda t: 5, msgtype_obs=None)
     """A hand-made bag (via rosbags) to test validation of foreign recordings."""
     from rosbags.rosbag2 import StoragePlugin, Writer
 
-    from ppod_ros.core.episode import _typestore
+    from ppod_ros.io.bags import _typestore
 
     ts = _typestore()
     F = ts.types["std_msgs/msg/Float64MultiArray"]
     L = ts.types["std_msgs/msg/MultiArrayLayout"]
     with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as w:
-        conns = {t: w.add_connection(t, msgtype_obs if (t == "state" and msgtype_obs) else wire.MSGTYPE_FLOAT_ARRAY, typestore=ts)
-                 for t in topics}
+        conns = {
+            t: w.add_connection(
+                t, msgtype_obs if (t == "state" and msgtype_obs) else wire.MSGTYPE_FLOAT_ARRAY, typestore=ts
+            )
+            for t in topics
+        }
         stamp = 0
         for t in range(max(n_obs, n_steps)):
             if "state" in conns and t < n_obs:
@@ -266,11 +293,21 @@ def _raw_bag(path, topics, n_obs, n_steps, uid_of=lambda t: 5, msgtype_obs=None)
                     msg = ts.types[msgtype_obs](data="x")
                     w.write(conns["state"], stamp, ts.serialize_cdr(msg, msgtype_obs))
                 else:
-                    w.write(conns["state"], stamp, ts.serialize_cdr(
-                        F(layout=L(dim=[], data_offset=0), data=wire.encode_state(uid_of(t), t, np.zeros(2))), wire.MSGTYPE_FLOAT_ARRAY))
+                    w.write(
+                        conns["state"],
+                        stamp,
+                        ts.serialize_cdr(
+                            F(layout=L(dim=[], data_offset=0), data=wire.encode_state(uid_of(t), t, np.zeros(2))),
+                            wire.MSGTYPE_FLOAT_ARRAY,
+                        ),
+                    )
             if "step" in conns and t < n_steps:
                 d = wire.encode_step_fields(uid_of(t), t, 0.0, False, t == n_steps - 1, 0.0, None if t == 0 else [1.0])
-                w.write(conns["step"], stamp + 1, ts.serialize_cdr(F(layout=L(dim=[], data_offset=0), data=d), wire.MSGTYPE_FLOAT_ARRAY))
+                w.write(
+                    conns["step"],
+                    stamp + 1,
+                    ts.serialize_cdr(F(layout=L(dim=[], data_offset=0), data=d), wire.MSGTYPE_FLOAT_ARRAY),
+                )
             stamp += 10
     return path
 
@@ -335,8 +372,18 @@ def stream(ep: Episode, uid: int, values=True):
         if t == 0:
             msgs.append(StepMsg(uid, 0, ep.obs[0]))
         else:
-            msgs.append(StepMsg(uid, t, ep.obs[t], float(ep.rewards[t - 1]), bool(ep.terminated[t - 1]),
-                                bool(ep.truncated[t - 1]), ep.actions[t - 1].copy(), float(ep.logps[t - 1])))
+            msgs.append(
+                StepMsg(
+                    uid,
+                    t,
+                    ep.obs[t],
+                    float(ep.rewards[t - 1]),
+                    bool(ep.terminated[t - 1]),
+                    bool(ep.truncated[t - 1]),
+                    ep.actions[t - 1].copy(),
+                    float(ep.logps[t - 1]),
+                )
+            )
         if values:
             a = ep.actions[t] if t < len(ep) else np.zeros(ep.actions.shape[1])
             lp = float(ep.logps[t]) if t < len(ep) else 0.0

@@ -8,6 +8,13 @@ from gymnasium.spaces import Box, Discrete
 
 from ppod_ros.algo.gail import Discriminator, relabel_rewards
 from ppod_ros.algo.storage import RolloutStorage
+from ppod_ros.core.config import GailConfig
+
+
+def gail_cfg(**kw) -> GailConfig:
+    """The settings these tests were written for: the discriminator's former defaults
+    (hidden [100, 100], lr 1e-3) unless a test sets them."""
+    return GailConfig(**{"hidden": [100, 100], "lr": 1e-3, **kw})
 
 
 @pytest.fixture(autouse=True)
@@ -27,7 +34,7 @@ def _two_distributions(n, rng):
 @pytest.mark.parametrize("grad_pen", [0.0, 10.0])
 def test_discriminator_separates_two_distributions(grad_pen):
     rng = np.random.default_rng(0)
-    disc = Discriminator((4,), np.float32, Discrete(3), {"grad_pen": grad_pen, "lr": 3e-3})
+    disc = Discriminator((4,), np.float32, Discrete(3), gail_cfg(grad_pen=grad_pen, lr=3e-3))
     eo, ea, po, pa = _two_distributions(512, rng)
     first = disc.update(eo[:128], ea[:128], po[:128], pa[:128])
     last = disc.fit(eo, ea, po, pa, epochs=10, batch_size=128, generator=torch.Generator().manual_seed(0))
@@ -41,7 +48,7 @@ def test_discriminator_separates_two_distributions(grad_pen):
 
 
 def test_reward_is_minus_log_one_minus_d_clipped():
-    disc = Discriminator((4,), np.float32, Box(-1, 1, (2,)), {"reward_clip": 3.0})
+    disc = Discriminator((4,), np.float32, Box(-1, 1, (2,)), gail_cfg(reward_clip=3.0))
     obs = torch.randn(64, 4) * 3
     act = torch.randn(64, 2)
     with torch.no_grad():
@@ -56,14 +63,14 @@ def test_reward_is_minus_log_one_minus_d_clipped():
 
 
 def test_discrete_actions_are_one_hot():
-    disc = Discriminator((2,), np.float32, Discrete(3), {})
+    disc = Discriminator((2,), np.float32, Discrete(3), gail_cfg())
     a = disc._act(torch.tensor([[2.0], [0.0]]), 2)
     assert torch.equal(a, F.one_hot(torch.tensor([2, 0]), 3).float())
 
 
 def test_image_discriminator_update_and_reward():
     shape = (40, 40, 6)
-    disc = Discriminator(shape, np.uint8, Discrete(9), {})
+    disc = Discriminator(shape, np.uint8, Discrete(9), gail_cfg())
     rng = np.random.default_rng(0)
     eo = rng.integers(0, 256, (16, *shape), dtype=np.uint8)
     po = rng.integers(0, 256, (16, *shape), dtype=np.uint8)
@@ -78,10 +85,21 @@ def test_relabel_rewards_replaces_storage_rewards_before_returns():
     rng = np.random.default_rng(1)
     T, N = 8, 3
     st = RolloutStorage(T, N, (4,), np.float32, 1, 0)
-    for t in range(T):
-        st.insert(np.arange(N), rng.normal(size=(N, 4)), None, np.zeros(N), rng.integers(0, 3, (N, 1)),
-                  np.zeros(N), np.zeros(N), np.full(N, 100.0), np.zeros(N, bool), np.zeros(N, bool), None)
-    disc = Discriminator((4,), np.float32, Discrete(3), {})
+    for _ in range(T):
+        st.insert(
+            np.arange(N),
+            rng.normal(size=(N, 4)),
+            None,
+            np.zeros(N),
+            rng.integers(0, 3, (N, 1)),
+            np.zeros(N),
+            np.zeros(N),
+            np.full(N, 100.0),
+            np.zeros(N, bool),
+            np.zeros(N, bool),
+            None,
+        )
+    disc = Discriminator((4,), np.float32, Discrete(3), gail_cfg())
     expected = disc.reward(st.obs.reshape(-1, 4), st.actions.reshape(-1, 1)).numpy().reshape(T, N)
     st.compute_returns(np.zeros(N), 0.9, 0.95)
     env_returns = st.returns.copy()

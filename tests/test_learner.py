@@ -8,16 +8,34 @@ import pytest
 import torch
 
 import ppod_ros.envs  # noqa: F401
+from ppod_ros.algo.learner import Learner
+from ppod_ros.algo.sources import LiveSlot, ReplaySlot
 from ppod_ros.core.config import load_config
 from ppod_ros.core.episode import EpisodeRecorder
-from ppod_ros.algo.learner import Learner
 from ppod_ros.core.protocol import ActionMsg, StepMsg
-from ppod_ros.algo.sources import LiveSlot, ReplaySlot
+from ppod_ros.core.registry import algorithm
 
 
 def corridor_cfg(**over):
     o = [f"{k}={v}" for k, v in over.items()]
-    return load_config(None, ["env_id=ppod_ros/Corridor-v0", "ppo.num_steps=64", "ppo.num_minibatches=2", "ppo.epochs=1", *o])
+    return load_config(
+        None, ["env_id=ppod_ros/Corridor-v0", "ppo.num_steps=64", "ppo.num_minibatches=2", "ppo.epochs=1", *o]
+    )
+
+
+def make_learner(cfg, env, num_slots, logger=None):
+    """The learner for ``cfg`` on ``env``'s spaces (what ``build(cfg).learner(n)`` makes, without
+    re-seeding the RNGs or building an env from the config)."""
+    return Learner(
+        env.observation_space,
+        env.action_space,
+        num_slots,
+        model=cfg.model,
+        ppo=cfg.ppo,
+        total_frames=cfg.total_frames,
+        bc_on_replays=algorithm(cfg.algo).bc_on_replays,
+        logger=logger,
+    )
 
 
 def run_episode(learner, slot_src, slot=0, recorder=None):
@@ -48,13 +66,13 @@ def test_replayed_episode_gives_identical_learner_inputs_except_logp():
     torch.manual_seed(0)
     cfg = corridor_cfg(num_envs=1)
     env = gym.make("ppod_ros/Corridor-v0", max_steps=20)
-    learner = Learner(cfg, env.observation_space, env.action_space, 1)
+    learner = make_learner(cfg, env, 1)
     live_msgs, ep = run_episode(learner, LiveSlot(env, seed=3), recorder=EpisodeRecorder())
     assert ep is not None and len(ep) == len(live_msgs) - 1
     n_live = int(learner.storage.ptr[0])
 
     torch.manual_seed(0)
-    learner2 = Learner(cfg, env.observation_space, env.action_space, 1)
+    learner2 = make_learner(cfg, env, 1)
     replay_msgs, _ = run_episode(learner2, ReplaySlot(ep))
     assert len(replay_msgs) == len(live_msgs)
     for a, b in zip(live_msgs, replay_msgs):
@@ -77,7 +95,7 @@ def test_replayed_episode_gives_identical_learner_inputs_except_logp():
 def test_learner_stores_executed_action_not_its_own_choice():
     cfg = corridor_cfg(num_envs=1)
     env = gym.make("ppod_ros/Corridor-v0")
-    learner = Learner(cfg, env.observation_space, env.action_space, 1)
+    learner = make_learner(cfg, env, 1)
     obs = np.eye(env.observation_space.shape[0], dtype=np.float32)[0]
     learner.act({0: StepMsg(episode=5, t=0, obs=obs)})
     # the source executed action 3 regardless of what the learner chose
@@ -91,7 +109,7 @@ def test_step_that_does_not_follow_is_dropped():
     cfg = corridor_cfg(num_envs=1)
     env = gym.make("ppod_ros/Corridor-v0")
     logged = []
-    learner = Learner(cfg, env.observation_space, env.action_space, 1, logger=logged.append)
+    learner = make_learner(cfg, env, 1, logger=logged.append)
     obs = np.zeros(env.observation_space.shape, np.float32)
     assert 0 in learner.act({0: StepMsg(episode=5, t=0, obs=obs)})
     assert learner.act({0: StepMsg(episode=5, t=3, obs=obs, action=np.array([0.0]))}) == {}
@@ -101,10 +119,20 @@ def test_step_that_does_not_follow_is_dropped():
 
 
 def test_gru_state_and_frame_stack_restart_at_every_episode_start():
-    cfg = load_config(None, ["env_id=ppod_ros/MemoryCue-v0", "model.kind=cnn_gru", "model.gru_hidden=16", "model.frame_stack=2", "ppo.num_steps=50", "ppo.num_minibatches=1"])
+    cfg = load_config(
+        None,
+        [
+            "env_id=ppod_ros/MemoryCue-v0",
+            "model.kind=cnn_gru",
+            "model.gru_hidden=16",
+            "model.frame_stack=2",
+            "ppo.num_steps=50",
+            "ppo.num_minibatches=1",
+        ],
+    )
     env = gym.make("ppod_ros/MemoryCue-v0")
     torch.manual_seed(1)
-    learner = Learner(cfg, env.observation_space, env.action_space, 1)
+    learner = make_learner(cfg, env, 1)
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 255, env.observation_space.shape, dtype=np.uint8) for _ in range(4)]
     learner.act({0: StepMsg(episode=1, t=0, obs=frames[0])})
@@ -113,7 +141,7 @@ def test_gru_state_and_frame_stack_restart_at_every_episode_start():
     assert learner.hidden.abs().sum() > 0  # the GRU carries state inside an episode
     # A new episode (t = 0) of the same slot: same answer as a fresh learner with the same weights.
     a1 = learner.act({0: StepMsg(episode=2, t=0, obs=frames[3])})[0]
-    fresh = Learner(cfg, env.observation_space, env.action_space, 1)
+    fresh = make_learner(cfg, env, 1)
     fresh.model.load_state_dict(learner.model.state_dict())
     a2 = fresh.act({0: StepMsg(episode=9, t=0, obs=frames[3])})[0]
     assert a1.value == pytest.approx(a2.value, abs=1e-6)
@@ -124,7 +152,7 @@ def test_gru_state_and_frame_stack_restart_at_every_episode_start():
 def test_full_slots_are_held_until_every_slot_is_full():
     cfg = corridor_cfg(num_envs=2, **{"ppo.num_steps": 3})
     env = gym.make("ppod_ros/Corridor-v0")
-    learner = Learner(cfg, env.observation_space, env.action_space, 2)
+    learner = make_learner(cfg, env, 2)
     obs = np.zeros(env.observation_space.shape, np.float32)
     a = np.array([0.0])
     learner.act({0: StepMsg(1, 0, obs), 1: StepMsg(2, 0, obs)})
@@ -142,7 +170,7 @@ def test_full_slots_are_held_until_every_slot_is_full():
 def test_abandoned_episode_is_cut_as_truncation():
     cfg = corridor_cfg(num_envs=1)
     env = gym.make("ppod_ros/Corridor-v0")
-    learner = Learner(cfg, env.observation_space, env.action_space, 1)
+    learner = make_learner(cfg, env, 1)
     obs = np.zeros(env.observation_space.shape, np.float32)
     learner.act({0: StepMsg(1, 0, obs)})
     learner.act({0: StepMsg(1, 1, obs, action=np.array([0.0]))})

@@ -8,9 +8,10 @@ import torch
 from gymnasium.spaces import Box, Discrete
 
 from ppod_ros.algo.models import CnnGruActorCritic, MlpActorCritic, build_model
+from ppod_ros.core.config import ModelConfig
 
 SMALL_IMG = (40, 40, 6)  # small but valid for the Nature CNN: keeps the tests fast
-SMALL_CFG = {"gru_hidden": 32}
+SMALL_CFG = ModelConfig(gru_hidden=32)
 
 
 @pytest.fixture(autouse=True)
@@ -20,19 +21,19 @@ def _seed():
 
 # ---------------------------------------------------------------------------- MLP
 def test_default_kinds():
-    assert isinstance(build_model((8,), np.float32, Discrete(4), {}), MlpActorCritic)
+    assert isinstance(build_model((8,), np.float32, Discrete(4), ModelConfig()), MlpActorCritic)
     assert isinstance(build_model(SMALL_IMG, np.uint8, Discrete(9), SMALL_CFG), CnnGruActorCritic)
     with pytest.raises(ValueError):
-        build_model((8,), np.float32, Discrete(4), {"kind": "transformer"})
+        build_model((8,), np.float32, Discrete(4), ModelConfig(kind="transformer"))
 
 
 def test_mlp_matches_sb3_layout_and_init():
-    m = build_model((8,), np.float32, Discrete(4), {})
+    m = build_model((8,), np.float32, Discrete(4), ModelConfig())
     assert not m.is_recurrent and m.hidden_size == 0 and m.discrete
     # SB3 MlpPolicy for LunarLander: two separate 8-64-64 tanh trunks, action head 64->4, value 64->1.
     trunk = (8 * 64 + 64) + (64 * 64 + 64)
     assert sum(p.numel() for p in m.parameters()) == 2 * trunk + (64 * 4 + 4) + (64 + 1)
-    assert all(isinstance(l, torch.nn.Tanh) for l in m.policy_net if not isinstance(l, torch.nn.Linear))
+    assert all(isinstance(layer, torch.nn.Tanh) for layer in m.policy_net if not isinstance(layer, torch.nn.Linear))
     # Orthogonal init: W W^T = gain^2 I on the smaller side.
     w = m.policy_net[2].weight.detach()
     assert torch.allclose(w @ w.T, 2.0 * torch.eye(64), atol=1e-4)
@@ -40,12 +41,12 @@ def test_mlp_matches_sb3_layout_and_init():
     assert torch.allclose(w @ w.T, 1e-4 * torch.eye(4), atol=1e-7)
     w = m.value_head.weight.detach()
     assert torch.allclose(w @ w.T, torch.ones(1, 1), atol=1e-5)
-    assert all(float(l.bias.detach().abs().max()) == 0.0 for l in m.modules() if isinstance(l, torch.nn.Linear))
+    assert all(float(lin.bias.detach().abs().max()) == 0.0 for lin in m.modules() if isinstance(lin, torch.nn.Linear))
     assert m.initial_state(3).shape == (3, 0)
 
 
 def test_mlp_discrete_act_and_evaluate():
-    m = build_model((8,), np.float32, Discrete(4), {})
+    m = build_model((8,), np.float32, Discrete(4), ModelConfig())
     obs = torch.randn(5, 8)
     a, logp, v, h = m.act(obs, m.initial_state(5), torch.zeros(5))
     assert a.shape == (5, 1) and a.dtype == torch.float32 and logp.shape == (5,) and v.shape == (5,)
@@ -64,7 +65,7 @@ def test_mlp_discrete_act_and_evaluate():
 
 
 def test_mlp_continuous_gaussian():
-    m = build_model((3,), np.float32, Box(-1, 1, (2,)), {"log_std_init": -0.5})
+    m = build_model((3,), np.float32, Box(-1, 1, (2,)), ModelConfig(log_std_init=-0.5))
     assert not m.discrete and m.action_dim == 2
     assert torch.allclose(m.log_std.detach(), torch.full((2,), -0.5))
     obs = np.random.default_rng(0).normal(size=(6, 3)).astype(np.float32)  # numpy input accepted
@@ -87,15 +88,15 @@ def test_mlp_continuous_gaussian():
 
 # ---------------------------------------------------------------------------- CNN + GRU
 def test_cnn_gru_shapes_and_resolutions():
-    m = build_model((84, 84, 12), np.uint8, Discrete(9), {})
+    m = build_model((84, 84, 12), np.uint8, Discrete(9), ModelConfig())
     assert m.is_recurrent and m.hidden_size == 256 and m.fc[0].in_features == 64 * 7 * 7
     obs = torch.randint(0, 256, (3, 84, 84, 12), dtype=torch.uint8)
     a, logp, v, h = m.act(obs, m.initial_state(3), torch.ones(3))
     assert a.shape == (3, 1) and logp.shape == (3,) and v.shape == (3,) and h.shape == (3, 256)
-    m64 = build_model((64, 64, 12), np.uint8, Discrete(9), {"gru_hidden": 64})
+    m64 = build_model((64, 64, 12), np.uint8, Discrete(9), ModelConfig(gru_hidden=64))
     assert m64.fc[0].in_features == 64 * 4 * 4 and m64.hidden_size == 64
     with pytest.raises(ValueError, match="too small"):
-        build_model((24, 24, 3), np.uint8, Discrete(9), {})
+        build_model((24, 24, 3), np.uint8, Discrete(9), ModelConfig())
 
 
 def test_cnn_input_is_channel_last_scaled():
@@ -124,8 +125,7 @@ def test_gru_state_zeroed_at_starts():
     starts = torch.zeros(6, 2)
     starts[3] = 1.0
     full = m.evaluate(obs, junk, starts, actions)
-    fresh = m.evaluate(obs[3:], m.initial_state(2), torch.ones(3, 2) * torch.tensor([1.0, 0, 0])[:, None],
-                       actions[3:])
+    fresh = m.evaluate(obs[3:], m.initial_state(2), torch.ones(3, 2) * torch.tensor([1.0, 0, 0])[:, None], actions[3:])
     for k in ("logp", "value", "entropy"):
         assert torch.allclose(full[k][3:], fresh[k], atol=1e-6)
     # ... and before the start the junk state does matter

@@ -11,6 +11,13 @@ from gymnasium.spaces import Box, Discrete
 from ppod_ros.algo.models import build_model
 from ppod_ros.algo.ppo import PPO, bc_losses, ppo_losses
 from ppod_ros.algo.storage import RolloutStorage
+from ppod_ros.core.config import ConfigError, ModelConfig, PPOConfig, from_dict
+
+
+def ppo_cfg(**kw) -> PPOConfig:
+    """The settings these tests were written for: PPO's former internal defaults (epochs 4,
+    num_minibatches 4, entropy_coef 0.01) unless a test sets them."""
+    return PPOConfig(**{"epochs": 4, "num_minibatches": 4, "entropy_coef": 0.01, **kw})
 
 
 @pytest.fixture(autouse=True)
@@ -65,20 +72,34 @@ def _discrete_storage(model, T=16, N=4, replay_envs=(), seed=0):
         obs = rng.normal(size=(N, obs_dim)).astype(np.float32)
         a, lp, v, _ = model.act(obs)
         for e in replay_envs:
-            a[e] = torch.from_numpy(rng.integers(0, model.n_outputs, 1).astype(np.float32)) if model.discrete \
+            a[e] = (
+                torch.from_numpy(rng.integers(0, model.n_outputs, 1).astype(np.float32))
+                if model.discrete
                 else torch.from_numpy(rng.normal(size=model.action_dim).astype(np.float32))
+            )
             lp[e] = 0.0
-        st.insert(np.arange(N), obs, None, np.zeros(N) if t else np.ones(N), a, lp, v,
-                  rng.normal(size=N), rng.random(N) < 0.05, np.zeros(N, bool), None)
+        st.insert(
+            np.arange(N),
+            obs,
+            None,
+            np.zeros(N) if t else np.ones(N),
+            a,
+            lp,
+            v,
+            rng.normal(size=N),
+            rng.random(N) < 0.05,
+            np.zeros(N, bool),
+            None,
+        )
     st.compute_returns(np.zeros(N), 0.99, 0.95)
     return st
 
 
 def test_ratio_is_pi_theta_when_behaviour_logp_is_zero():
-    model = build_model((5,), np.float32, Discrete(4), {})
+    model = build_model((5,), np.float32, Discrete(4), ModelConfig())
     st = _discrete_storage(model, replay_envs=(0, 1, 2, 3))
     assert (st.logps == 0).all()
-    ppo = PPO(model, {"num_minibatches": 1})
+    ppo = PPO(model, ppo_cfg(num_minibatches=1))
     mb = next(st.minibatches(1, recurrent=False, generator=0))
     with torch.no_grad():
         terms = ppo.minibatch_loss(mb)
@@ -105,10 +126,10 @@ def test_bc_loss_is_cross_entropy_on_logits():
 
 @pytest.mark.parametrize("space", [Discrete(4), Box(-1, 1, (2,))])
 def test_ppo_bc_replaces_surrogate_on_replayed_steps_only(space):
-    model = build_model((5,), np.float32, space, {})
+    model = build_model((5,), np.float32, space, ModelConfig())
     st = _discrete_storage(model, T=8, N=4, replay_envs=(1, 3))
-    cfg = {"algo": "ppo_bc", "bc_coef": 2.0, "clip": 0.2, "value_coef": 0.5, "entropy_coef": 0.01}
-    ppo = PPO(model, cfg)
+    cfg = ppo_cfg(bc_coef=2.0, clip=0.2, value_coef=0.5, entropy_coef=0.01)
+    ppo = PPO(model, cfg, bc_on_replays=True)  # ppo_bc
     mb = next(st.minibatches(1, recurrent=True, generator=0))  # (T, N) with all envs
     with torch.no_grad():
         terms = ppo.minibatch_loss(mb)
@@ -129,7 +150,7 @@ def test_ppo_bc_replaces_surrogate_on_replayed_steps_only(space):
     assert float(terms["policy_loss"]) == pytest.approx(float(pg[~m].mean()), rel=1e-5, abs=1e-7)
     # value loss and entropy do not depend on the algo
     with torch.no_grad():
-        plain = PPO(model, {**cfg, "algo": "ppo"}).minibatch_loss(mb)
+        plain = PPO(model, cfg, bc_on_replays=False).minibatch_loss(mb)
     assert float(plain["value_loss"]) == pytest.approx(float(terms["value_loss"]))
     assert float(plain["entropy"]) == pytest.approx(float(terms["entropy"]))
 
@@ -142,10 +163,14 @@ def _full_batch_loss(ppo, st):
 
 @pytest.mark.parametrize("algo,space", [("ppo", Discrete(4)), ("ppo", Box(-1, 1, (2,))), ("ppo_bc", Discrete(4))])
 def test_update_reduces_loss_on_fixed_batch(algo, space):
-    model = build_model((5,), np.float32, space, {})
+    model = build_model((5,), np.float32, space, ModelConfig())
     st = _discrete_storage(model, T=32, N=4, replay_envs=(0,))
-    ppo = PPO(model, {"lr": 1e-3, "epochs": 4, "num_minibatches": 2, "clip": 0.2, "value_coef": 0.5,
-                      "entropy_coef": 0.0, "max_grad_norm": 0.5, "algo": algo, "seed": 0})
+    ppo = PPO(
+        model,
+        ppo_cfg(lr=1e-3, epochs=4, num_minibatches=2, clip=0.2, value_coef=0.5, entropy_coef=0.0, max_grad_norm=0.5),
+        bc_on_replays=algo == "ppo_bc",
+        seed=0,
+    )
     before = _full_batch_loss(ppo, st)
     stats = ppo.update(st)
     after = _full_batch_loss(ppo, st)
@@ -157,7 +182,7 @@ def test_update_reduces_loss_on_fixed_batch(algo, space):
 
 
 def test_recurrent_update_runs_and_first_minibatch_ratio_is_one():
-    model = build_model((40, 40, 6), np.uint8, Discrete(9), {"gru_hidden": 32})
+    model = build_model((40, 40, 6), np.uint8, Discrete(9), ModelConfig(gru_hidden=32))
     T, N = 12, 3
     st = RolloutStorage(T, N, model.obs_shape, np.uint8, 1, model.hidden_size)
     rng = np.random.default_rng(0)
@@ -169,7 +194,7 @@ def test_recurrent_update_runs_and_first_minibatch_ratio_is_one():
         st.insert(np.arange(N), obs, h, s, a, lp, v, rng.normal(size=N), np.full(N, t == 4), np.zeros(N, bool), None)
         h = h_new
     st.compute_returns(model.value(obs, h, np.zeros(N)), 0.99, 0.95)
-    ppo = PPO(model, {"epochs": 2, "num_minibatches": 2, "seed": 0, "clip": 0.1})
+    ppo = PPO(model, ppo_cfg(epochs=2, num_minibatches=2, clip=0.1), seed=0)
     mb = next(st.minibatches(2, recurrent=True, generator=0))
     with torch.no_grad():
         r = ppo.minibatch_loss(mb)["ratio"]
@@ -179,10 +204,10 @@ def test_recurrent_update_runs_and_first_minibatch_ratio_is_one():
 
 
 def test_grad_norm_is_clipped():
-    model = build_model((5,), np.float32, Discrete(4), {})
+    model = build_model((5,), np.float32, Discrete(4), ModelConfig())
     st = _discrete_storage(model, T=16, N=2)
     before = [p.detach().clone() for p in model.parameters()]
-    ppo = PPO(model, {"lr": 1.0, "epochs": 1, "num_minibatches": 1, "max_grad_norm": 1e-3, "adam_eps": 1e-5})
+    ppo = PPO(model, ppo_cfg(lr=1.0, epochs=1, num_minibatches=1, max_grad_norm=1e-3, adam_eps=1e-5))
     # Adam normalises the step; use SGD to check the clipped step size directly
     ppo.optimizer = torch.optim.SGD(model.parameters(), lr=1.0)
     stats = ppo.update(st)
@@ -191,8 +216,10 @@ def test_grad_norm_is_clipped():
 
 
 def test_config_validation():
-    model = build_model((5,), np.float32, Discrete(4), {})
-    with pytest.raises(ValueError):
-        PPO(model, {"algo": "trpo"})
-    ppo = PPO(model, {"gamma": 0.99, "lr": None})  # other ppo.* keys are carried, None = default
+    model = build_model((5,), np.float32, Discrete(4), ModelConfig())
+    with pytest.raises(ConfigError, match="trpo"):  # the algorithm is validated with the config
+        from_dict({"algo": "trpo"})
+    ppo = PPO(model)  # no config: PPOConfig's defaults
+    assert ppo.optimizer.param_groups[0]["lr"] == 3e-4 and ppo.optimizer.param_groups[0]["eps"] == 1e-5
+    ppo = PPO(model, PPOConfig(gamma=0.99))  # other ppo.* fields are carried along, the rest default
     assert ppo.optimizer.param_groups[0]["lr"] == 3e-4 and ppo.optimizer.param_groups[0]["eps"] == 1e-5

@@ -8,7 +8,6 @@ import zlib
 import numpy as np
 import pytest
 
-from ppod_ros.core.episode import Episode, EpisodeFileError
 from ppod_ros.algo.replay import (
     PRIORITY_EPS,
     EpisodeScheduler,
@@ -17,6 +16,9 @@ from ppod_ros.algo.replay import (
     episode_priority,
     sampling_probabilities,
 )
+from ppod_ros.core.config import ReplayConfig
+from ppod_ros.core.episode import Episode
+from ppod_ros.io.bags import EpisodeFileError
 
 
 def ep(value=0.0, ret=0.0, T=4, tag=None, values=None) -> Episode:
@@ -26,9 +28,16 @@ def ep(value=0.0, ret=0.0, T=4, tag=None, values=None) -> Episode:
     term[-1] = True
     vals = np.full(T + 1, float(value)) if values is None else np.asarray(values, dtype=np.float64)
     rng = np.random.default_rng(zlib.crc32(repr((value, ret, tag)).encode()))
-    return Episode(obs=rng.normal(size=(T + 1, 3)).astype(np.float32), actions=rng.integers(0, 4, (T, 1)).astype(float),
-                   rewards=r, terminated=term, truncated=np.zeros(T, bool), logps=rng.normal(size=T), values=vals,
-                   meta={"task": "unit", "tag": tag})
+    return Episode(
+        obs=rng.normal(size=(T + 1, 3)).astype(np.float32),
+        actions=rng.integers(0, 4, (T, 1)).astype(float),
+        rewards=r,
+        terminated=term,
+        truncated=np.zeros(T, bool),
+        logps=rng.normal(size=T),
+        values=vals,
+        meta={"task": "unit", "tag": tag},
+    )
 
 
 def binom_ok(count, n, p, sigmas=5.0):
@@ -72,8 +81,12 @@ def test_probabilities_are_q_to_the_alpha():
 
 
 def make_dv_store(priorities, shift="nonneg", seed=0):
-    st = ReplayStore(dict(rho=0.0, phi=1.0, dv_capacity=len(priorities), dr_capacity=len(priorities) + 1,
-                          priority_shift=shift, seed=seed))
+    st = ReplayStore(
+        ReplayConfig(
+            rho=0.0, phi=1.0, dv_capacity=len(priorities), dr_capacity=len(priorities) + 1, priority_shift=shift
+        ),
+        seed=seed,
+    )
     for i, v in enumerate(priorities):
         assert st.add_episode(ep(value=v, tag=i)) == "dv"
     return st
@@ -118,7 +131,7 @@ def test_sampling_returns_stable_ids():
 # --- sources ------------------------------------------------------------------------------------
 @pytest.mark.parametrize("rho,phi", [(0.1, 0.3), (0.5, 0.0), (0.0, 0.0), (0.25, 0.75)])
 def test_source_frequencies(rho, phi):
-    st = ReplayStore(dict(rho=rho, phi=phi, dv_capacity=5, dr_capacity=6, seed=1))
+    st = ReplayStore(ReplayConfig(rho=rho, phi=phi, dv_capacity=5, dr_capacity=6), seed=1)
     st.add_demo(ep(ret=1.0))
     if phi > 0:
         st.add_episode(ep(value=0.3))
@@ -134,7 +147,7 @@ def test_source_frequencies(rho, phi):
 
 
 def test_empty_buffers_give_their_probability_to_live():
-    st = ReplayStore(dict(rho=0.2, phi=0.3, dv_capacity=5, dr_capacity=6, seed=3))
+    st = ReplayStore(ReplayConfig(rho=0.2, phi=0.3, dv_capacity=5, dr_capacity=6), seed=3)
     assert st.source_probabilities() == {"dr": 0.0, "dv": 0.0, "live": 1.0}
     rng = np.random.default_rng(0)
     assert {st.sample_source(rng) for _ in range(500)} == {"live"}
@@ -147,7 +160,7 @@ def test_empty_buffers_give_their_probability_to_live():
 
 
 def test_sample_dr_is_uniform():
-    st = ReplayStore(dict(rho=1.0, phi=0.0, dv_capacity=0, dr_capacity=10, seed=0))
+    st = ReplayStore(ReplayConfig(rho=1.0, phi=0.0, dv_capacity=0, dr_capacity=10), seed=0)
     for i in range(5):
         st.add_demo(ep(ret=1.0, tag=i))
     ids = st.dr_ids()
@@ -161,7 +174,7 @@ def test_sample_dr_is_uniform():
 
 # --- D_R ----------------------------------------------------------------------------------------
 def test_dr_fifo_protects_demos():
-    st = ReplayStore(dict(rho=0.5, phi=0.0, dv_capacity=0, dr_capacity=4, seed=0))
+    st = ReplayStore(ReplayConfig(rho=0.5, phi=0.0, dv_capacity=0, dr_capacity=4), seed=0)
     d1, d2 = st.add_demo(ep(ret=1.0, tag="d1")), st.add_demo(ep(ret=1.0, tag="d2"))
     for i in range(5):
         st.add_episode(ep(ret=1.0, tag=f"s{i}"))
@@ -174,7 +187,7 @@ def test_dr_fifo_protects_demos():
 
 
 def test_dr_fifo_unprotected():
-    st = ReplayStore(dict(rho=0.5, phi=0.0, dv_capacity=0, dr_capacity=3, protect_demos=False, seed=0))
+    st = ReplayStore(ReplayConfig(rho=0.5, phi=0.0, dv_capacity=0, dr_capacity=3, protect_demos=False), seed=0)
     st.add_demo(ep(ret=1.0, tag="d1"))
     for i in range(3):
         st.add_episode(ep(ret=1.0, tag=f"s{i}"))
@@ -183,7 +196,7 @@ def test_dr_fifo_unprotected():
 
 
 def test_dr_always_keeps_the_newest_success():
-    st = ReplayStore(dict(rho=0.5, phi=0.0, dv_capacity=0, dr_capacity=2, seed=0))
+    st = ReplayStore(ReplayConfig(rho=0.5, phi=0.0, dv_capacity=0, dr_capacity=2), seed=0)
     for i in range(3):
         st.add_demo(ep(ret=1.0, tag=f"d{i}"))
     st.add_episode(ep(ret=1.0, tag="s0"))
@@ -192,14 +205,14 @@ def test_dr_always_keeps_the_newest_success():
 
 
 def test_success_threshold_routes():
-    st = ReplayStore(dict(rho=0.1, phi=0.3, dv_capacity=3, dr_capacity=4, success_threshold=0.5, seed=0))
+    st = ReplayStore(ReplayConfig(rho=0.1, phi=0.3, dv_capacity=3, dr_capacity=4, success_threshold=0.5), seed=0)
     assert st.add_episode(ep(ret=0.5)) == "dv"  # not > threshold
     assert st.add_episode(ep(ret=0.51)) == "dr"
 
 
 # --- D_V ----------------------------------------------------------------------------------------
 def test_dv_admission_and_replacement():
-    st = ReplayStore(dict(rho=0.0, phi=0.5, dv_capacity=3, dr_capacity=4, seed=0))
+    st = ReplayStore(ReplayConfig(rho=0.0, phi=0.5, dv_capacity=3, dr_capacity=4), seed=0)
     for v in (0.3, 0.1, 0.5):
         assert st.add_episode(ep(value=v, tag=v)) == "dv"
     assert st.add_episode(ep(value=0.05, tag="low")) == "rejected"  # lower than the lowest
@@ -209,7 +222,7 @@ def test_dv_admission_and_replacement():
     assert st.add_episode(ep(value=0.4, tag="x")) == "dv"  # replaces 0.2
     assert [e.meta["tag"] for e in st.dv_episodes()] == [0.3, 0.5, "x"]
     assert st.add_episode(ep(values=[np.nan] * 5, tag="novalues")) == "rejected"
-    st2 = ReplayStore(dict(rho=0.0, phi=0.5, dv_capacity=2, dr_capacity=3, seed=0))
+    st2 = ReplayStore(ReplayConfig(rho=0.0, phi=0.5, dv_capacity=2, dr_capacity=3), seed=0)
     assert st2.add_episode(ep(values=[np.nan] * 5)) == "dv"  # room: enters with the lowest priority
     assert st2.add_episode(ep(value=-3.0)) == "dv"
     assert st2.add_episode(ep(value=-2.0, tag="in")) == "dv"  # replaces the no-value entry first
@@ -217,7 +230,7 @@ def test_dv_admission_and_replacement():
 
 
 def test_dv_eviction_ties_go_oldest_first():
-    st = ReplayStore(dict(rho=0.0, phi=0.5, dv_capacity=3, dr_capacity=4, seed=0))
+    st = ReplayStore(ReplayConfig(rho=0.0, phi=0.5, dv_capacity=3, dr_capacity=4), seed=0)
     for tag in ("a", "b", "c"):
         st.add_episode(ep(value=0.2, tag=tag))
     st.add_episode(ep(value=0.3, tag="d"))
@@ -225,7 +238,7 @@ def test_dv_eviction_ties_go_oldest_first():
 
 
 def test_dv_closed_while_phi_is_zero():
-    st = ReplayStore(dict(rho=0.3, phi=0.0, dv_capacity=50, dr_capacity=51, seed=0))
+    st = ReplayStore(ReplayConfig(rho=0.3, phi=0.0, dv_capacity=50, dr_capacity=51), seed=0)
     assert st.add_episode(ep(value=1.0)) == "ignored" and st.stats()["dv_size"] == 0
 
 
@@ -246,7 +259,7 @@ def test_value_refresh_changes_priority_and_sampling():
 
 
 def test_refresh_of_a_replaced_entry_is_dropped():
-    st = ReplayStore(dict(rho=0.0, phi=0.5, dv_capacity=1, dr_capacity=2, seed=0))
+    st = ReplayStore(ReplayConfig(rho=0.0, phi=0.5, dv_capacity=1, dr_capacity=2), seed=0)
     st.add_episode(ep(value=0.1))
     idx, old = st.sample_dv(np.random.default_rng(0))
     st.add_episode(ep(value=0.5))  # replaces it while it is being replayed
@@ -256,13 +269,13 @@ def test_refresh_of_a_replaced_entry_is_dropped():
     assert st.refresh_values(idx2, np.full(5, 2.0), episode=cur)
     st.add_demo(ep(ret=1.0))
     assert not st.refresh_values(st.dr_ids()[0], np.full(5, 2.0))  # not a D_V entry
-    off = ReplayStore(dict(rho=0.0, phi=0.5, dv_capacity=1, dr_capacity=2, refresh_values=False, seed=0))
+    off = ReplayStore(ReplayConfig(rho=0.0, phi=0.5, dv_capacity=1, dr_capacity=2, refresh_values=False), seed=0)
     off.add_episode(ep(value=0.1))
     assert not off.refresh_values(off.dv_ids()[0], np.full(5, 2.0))
 
 
 def test_stats_keys():
-    st = ReplayStore(dict(rho=0.1, phi=0.3, seed=0))
+    st = ReplayStore(ReplayConfig(rho=0.1, phi=0.3), seed=0)
     s = st.stats()
     for k in ("rho", "phi", "dr_size", "dv_size", "dr_capacity", "dv_capacity", "n_successes"):
         assert k in s
@@ -271,7 +284,7 @@ def test_stats_keys():
 
 # --- persistence --------------------------------------------------------------------------------
 def filled_store(seed=0):
-    st = ReplayStore(dict(rho=0.2, phi=0.4, dv_capacity=4, dr_capacity=5, seed=seed))
+    st = ReplayStore(ReplayConfig(rho=0.2, phi=0.4, dv_capacity=4, dr_capacity=5), seed=seed)
     st.add_demo(ep(ret=1.0, tag="demo"))
     for i, v in enumerate((0.3, 0.7, 0.1, 0.5, 0.6)):
         st.add_episode(ep(value=v, tag=f"f{i}"))
@@ -305,7 +318,7 @@ def same_episodes(a: list[Episode], b: list[Episode]):
 def test_save_load_roundtrip(tmp_path):
     st = filled_store()
     st.save(tmp_path / "replay", extra={"note": "hi"})
-    back = ReplayStore.load(tmp_path / "replay", dict(rho=0.2, phi=0.4, dv_capacity=4, dr_capacity=5))
+    back = ReplayStore.load(tmp_path / "replay", ReplayConfig(rho=0.2, phi=0.4, dv_capacity=4, dr_capacity=5))
     assert back.stats() == st.stats()
     assert back.schedule == st.schedule and back.extra == {"note": "hi"}
     assert back.dr_ids() == st.dr_ids() and back.dv_ids() == st.dv_ids()
@@ -347,7 +360,7 @@ def test_save_is_incremental_and_cleans_up(tmp_path, monkeypatch):
     names = {p.name for p in (d / "episodes").iterdir()}
     assert ".ep00000099_r0000.mcap.tmp-dead" not in names and "README.txt" in names
     assert not (d / ".index.json.tmp").exists()
-    back = ReplayStore.load(d, {})
+    back = ReplayStore.load(d, None)  # None: the saved settings
     assert back.dv_ids() == st.dv_ids() and np.array_equal(back.dv_priorities(), st.dv_priorities())
 
 

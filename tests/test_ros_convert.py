@@ -9,8 +9,9 @@ import pytest
 
 pytest.importorskip("rclpy")
 
-from ppod_ros.ros import codecs as rc  # noqa: E402
 from ppod_ros.core.protocol import ActionMsg, StepMsg  # noqa: E402
+from ppod_ros.core.sessions.pairing import StepPairer  # noqa: E402
+from ppod_ros.ros import codecs as rc  # noqa: E402
 
 pytestmark = pytest.mark.ros
 
@@ -37,12 +38,15 @@ def test_image_with_row_padding_decodes():
     assert np.array_equal(rc.decode_image(msg, (2, 3, 3))[2], obs)
 
 
-@pytest.mark.parametrize("mutate,kind", [
-    (lambda m: setattr(m, "encoding", "bgr8"), "encoding"),
-    (lambda m: setattr(m, "height", 5), "size"),
-    (lambda m: setattr(m, "data", bytes(10)), "size"),
-    (lambda m: setattr(m.header.stamp, "sec", 0), "key"),
-])
+@pytest.mark.parametrize(
+    "mutate,kind",
+    [
+        (lambda m: setattr(m, "encoding", "bgr8"), "encoding"),
+        (lambda m: setattr(m, "height", 5), "size"),
+        (lambda m: setattr(m, "data", bytes(10)), "size"),
+        (lambda m: setattr(m.header.stamp, "sec", 0), "key"),
+    ],
+)
 def test_image_validation(mutate, kind):
     codec = rc.ObsCodec((6, 5, 3), np.uint8)
     msg = codec.encode(9, 1, np.zeros((6, 5, 3), np.uint8))
@@ -86,18 +90,21 @@ def test_step_round_trip():
     assert back.action.tolist() == [3.0]
 
 
-@pytest.mark.parametrize("data,kind", [
-    ([42, 1, 0, 0, 0], "size"),  # header too short
-    ([42, 1, float("nan"), 0, 0, 0, 1], "nan"),
-    ([42, 1, 0, 0.5, 0, 0, 1], "range"),  # flag not 0/1
-    ([42, 1, 0, 0, 0, 0, 7], "range"),  # action outside Discrete(4)
-    ([42, 1, 0, 0, 0, 0, 1, 2], "size"),  # action of the wrong size
-    ([42, 1, 0, 0, 0, 0], "size"),  # t > 0 without the executed action
-    ([42, 0, 0, 0, 0, 0, 1], "size"),  # t = 0 with an action
-    ([42, 0, 0, 1, 0, 0], "range"),  # an episode cannot end at t = 0
-    ([-3, 1, 0, 0, 0, 0, 1], "key"),
-    ([42, 1.5, 0, 0, 0, 0, 1], "key"),
-])
+@pytest.mark.parametrize(
+    "data,kind",
+    [
+        ([42, 1, 0, 0, 0], "size"),  # header too short
+        ([42, 1, float("nan"), 0, 0, 0, 1], "nan"),
+        ([42, 1, 0, 0.5, 0, 0, 1], "range"),  # flag not 0/1
+        ([42, 1, 0, 0, 0, 0, 7], "range"),  # action outside Discrete(4)
+        ([42, 1, 0, 0, 0, 0, 1, 2], "size"),  # action of the wrong size
+        ([42, 1, 0, 0, 0, 0], "size"),  # t > 0 without the executed action
+        ([42, 0, 0, 0, 0, 0, 1], "size"),  # t = 0 with an action
+        ([42, 0, 0, 1, 0, 0], "range"),  # an episode cannot end at t = 0
+        ([-3, 1, 0, 0, 0, 0, 1], "key"),
+        ([42, 1.5, 0, 0, 0, 0, 1], "key"),
+    ],
+)
 def test_step_validation(data, kind):
     from std_msgs.msg import Float64MultiArray
 
@@ -115,14 +122,23 @@ def test_action_round_trip_and_validation():
     back = rc.decode_action(m, DISCRETE)
     assert (back.key, back.logp, back.value, back.action.tolist()) == ((7, 2), -0.5, 0.25, [3.0])
     # the value may be unknown (NaN); the action may not
-    assert np.isnan(rc.decode_action(rc.encode_action(ActionMsg(7, 2, np.array([1.0]), 0.0, float("nan"))), DISCRETE).value)
-    for bad, kind in ((np.array([4.0]), "range"), (np.array([1.5]), "range"), (np.array([np.nan]), "nan"),
-                      (np.array([1.0, 2.0]), "size")):
+    assert np.isnan(
+        rc.decode_action(rc.encode_action(ActionMsg(7, 2, np.array([1.0]), 0.0, float("nan"))), DISCRETE).value
+    )
+    for bad, kind in (
+        (np.array([4.0]), "range"),
+        (np.array([1.5]), "range"),
+        (np.array([np.nan]), "nan"),
+        (np.array([1.0, 2.0]), "size"),
+    ):
         with pytest.raises(rc.MessageError) as e:
             rc.decode_action(rc.encode_action(ActionMsg(7, 2, bad, 0.0, 0.0)), DISCRETE)
         assert e.value.kind == kind
     box = rc.ActionSpec(False, 2)
-    assert rc.decode_action(rc.encode_action(ActionMsg(7, 2, np.array([5.0, -9.0]))), box).action.tolist() == [5.0, -9.0]
+    assert rc.decode_action(rc.encode_action(ActionMsg(7, 2, np.array([5.0, -9.0]))), box).action.tolist() == [
+        5.0,
+        -9.0,
+    ]
 
 
 def test_action_spec_from_gym_spaces():
@@ -133,8 +149,11 @@ def test_action_spec_from_gym_spaces():
 
 
 def test_pairer_joins_by_key_in_any_order():
-    p = rc.StepPairer(max_pending=2)
-    rec = lambda uid, t: rc.decode_step(rc.encode_step(StepMsg(uid, t, None, action=None if t == 0 else np.array([1.0]))))  # noqa: E731
+    p = StepPairer(max_pending=2)
+
+    def rec(uid, t):
+        return rc.decode_step(rc.encode_step(StepMsg(uid, t, None, action=None if t == 0 else np.array([1.0]))))
+
     assert p.add_record(0, rec(5, 0)) is None
     assert p.add_obs(1, 5, 0, "other slot") is None
     s = p.add_obs(0, 5, 0, "obs0")
@@ -161,8 +180,8 @@ def test_encoding_speed():
 
 # --- topic table ----------------------------------------------------------------------------------
 def test_topic_table_and_markdown():
-    from ppod_ros.ros import topics
     from ppod_ros.core import wire
+    from ppod_ros.ros import topics
 
     for name, type_name in wire.TOPIC_TYPES.items():  # the table agrees with the wire layouts
         spec = next(t for t in topics.TOPICS.values() if t.name == name)
@@ -225,31 +244,32 @@ def test_cleanup_shm_removes_only_new_unused_files(tmp_path):
 
 
 def test_declare_coercion():
-    from ppod_ros.ros.environment import _coerce
+    # the one coercer behind files, --set and ROS parameters (ppod_ros.ros.params reads through it)
+    from ppod_ros.core.config import coerce
 
-    assert _coerce(0.5, 1, "x") == 1.0 and isinstance(_coerce(0.5, 1, "x"), float)
-    assert _coerce(3, 4.0, "x") == 4
-    assert _coerce(True, "false", "x") is False
+    assert coerce(float, 1, "x") == 1.0 and isinstance(coerce(float, 1, "x"), float)
+    assert coerce(int, 4.0, "x") == 4 and isinstance(coerce(int, 4.0, "x"), int)
+    assert coerce(bool, "false", "x") is False
     with pytest.raises(ValueError):
-        _coerce(3, 4.5, "x")
+        coerce(int, 4.5, "x")
     with pytest.raises(ValueError):
-        _coerce(True, 3, "x")
+        coerce(bool, 3, "x")
 
 
 # --- launcher / tools helpers --------------------------------------------------------------------
 def test_params_document_and_node_specs():
+    import dataclasses
+
     import yaml
 
+    from ppod_ros.core.config import Config
     from ppod_ros.tools import launch
-    from ppod_ros.ros.environment import config_defaults
 
-    cfg = config_defaults()
-    cfg["env_kwargs"] = {}
-    cfg["num_envs"] = 5
-    cfg["ros"]["sim_processes"] = 2
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, env_kwargs={}, num_envs=5, ros=dataclasses.replace(cfg.ros, sim_processes=2))
     doc = launch.params_document(cfg)
     params = doc["/**"]["ros__parameters"]
-    assert "env_kwargs" not in params and params["ppo"]["clip"] == cfg["ppo"]["clip"]
+    assert "env_kwargs" not in params and params["ppo"]["clip"] == cfg.ppo.clip
     assert yaml.safe_load(yaml.safe_dump(doc)) == doc
     specs = launch.node_specs(cfg)
     assert [s.name for s in specs] == ["replay_node", "sim_node_0", "sim_node_1", "learner_node"]
@@ -272,13 +292,27 @@ def test_message_to_yaml_and_hz_stats():
     assert hz_stats([1.0]) is None
 
 
+def test_parameters_markdown_has_one_row_per_parameter():
+    import dataclasses
+
+    from ppod_ros.core.config import RosConfig, parameters
+    from ppod_ros.ros.params import parameters_markdown
+
+    rows = [line for line in parameters_markdown().splitlines() if line.startswith("| `")]
+    names = [row.split("`")[1] for row in rows]
+    assert names == [p.name for p in parameters()]  # one row per leaf, in declaration order
+    assert {f"ros.{f.name}" for f in dataclasses.fields(RosConfig)} <= set(names)  # every ros.* field
+    for p, row in zip(parameters(), rows):
+        assert p.doc and p.doc in row  # with its one-line description
+
+
 def test_docs_tables_are_current():
     """docs/ros.md embeds the generated topic table (``python -m ppod_ros.ros.topics --markdown``)
     and the ros.* parameter table (``--parameters``); regenerate them when this fails."""
     from pathlib import Path
 
     from ppod_ros.ros import topics
-    from ppod_ros.ros.environment import parameters_markdown
+    from ppod_ros.ros.params import parameters_markdown
 
     doc = (Path(__file__).resolve().parents[1] / "docs" / "ros.md").read_text()
     assert topics.markdown() in doc

@@ -20,10 +20,31 @@ DEMOS = REPO / "ppod_ros" / "data" / "demos" / "corridor"
 
 
 def _launch(node_procs, ros_domain, run_dir, *extra):
-    return node_procs([sys.executable, "-m", "ppod_ros.tools.cli", "launch", str(CONFIG), "--domain-id", str(ros_domain),
-                       "--run-dir", str(run_dir), "--no-color", "--set", f"demo_dir={DEMOS}",
-                       "--set", "log.tensorboard=false", "--set", "ros.resend_timeout=0.5", "--set", "ros.lost_timeout=2.5", *extra],
-                      name="launch", ros_args=False)
+    return node_procs(
+        [
+            sys.executable,
+            "-m",
+            "ppod_ros.tools.cli",
+            "launch",
+            str(CONFIG),
+            "--domain-id",
+            str(ros_domain),
+            "--run-dir",
+            str(run_dir),
+            "--no-color",
+            "--set",
+            f"demo_dir={DEMOS}",
+            "--set",
+            "log.tensorboard=false",
+            "--set",
+            "ros.resend_timeout=0.5",
+            "--set",
+            "ros.lost_timeout=2.5",
+            *extra,
+        ],
+        name="launch",
+        ros_args=False,
+    )
 
 
 def _pids(out: str) -> dict[str, int]:
@@ -62,10 +83,12 @@ def test_launch_starts_and_stops_the_stack(node_procs, ros_env, ros_domain, tmp_
 
 def test_stack_learns_corridor_and_survives_a_killed_sim(node_procs, ros_env, ros_domain, tmp_path):
     from ppod_ros.algo.replay import ReplayStore
+    from ppod_ros.core.config import ReplayConfig
 
     run_dir = tmp_path / "run"
-    launch = _launch(node_procs, ros_domain, run_dir, "--frames", "30000", "--respawn",
-                     "--set", "ros.respawn_delay=0.5")
+    launch = _launch(
+        node_procs, ros_domain, run_dir, "--frames", "30000", "--respawn", "--set", "ros.respawn_delay=0.5"
+    )
     out = launch.wait_for_output("update 3:", 180)
     sim_pid = _pids(out)["sim_node"]
     os.kill(sim_pid, signal.SIGKILL)  # mid-episode: 8 slots are stepping
@@ -84,7 +107,7 @@ def test_stack_learns_corridor_and_survives_a_killed_sim(node_procs, ros_env, ro
     # learned: the live success rate over the last episodes (a random policy: ~1e-6)
     assert summary["replay/success_rate"] >= 0.8, summary.get("history", [])[-3:]
 
-    store = ReplayStore.load(run_dir / "replay", {"rho": 0.1, "phi": 0.0})
+    store = ReplayStore.load(run_dir / "replay", ReplayConfig(rho=0.1, phi=0.0))
     eps = store.dr_episodes() + store.dv_episodes()
     assert len(eps) > 1
     for ep in eps:  # whole episodes only: every one ends with an end flag, nothing partial

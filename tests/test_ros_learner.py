@@ -14,20 +14,39 @@ def test_learner_pairs_rejects_malformed_and_answers_duplicates(node_procs, ros_
     from sensor_msgs.msg import Image
     from std_msgs.msg import Float64MultiArray
 
-    from ppod_ros.ros import codecs as rc
     from ppod_ros.core.protocol import StepMsg
+    from ppod_ros.ros import codecs as rc
     from ppod_ros.ros.topics import qos
 
-    learner = node_procs("learner_node.main", "-p", "env_id:=ppod_ros/MemoryCue-v0", "-p", "num_envs:=2",
-                         "-p", "algo:=ppo", "-p", "ppo.num_steps:=64", "-p", "log.tensorboard:=false",
-                         "-p", f"run_dir:={tmp_path / 'run'}", "-p", "ros.diagnostics_period:=0.2",
-                         "-p", "torch_threads:=1")
+    learner = node_procs(
+        "learner_node.node",
+        "-p",
+        "env_id:=ppod_ros/MemoryCue-v0",
+        "-p",
+        "num_envs:=2",
+        "-p",
+        "algo:=ppo",
+        "-p",
+        "ppo.num_steps:=64",
+        "-p",
+        "log.tensorboard:=false",
+        "-p",
+        f"run_dir:={tmp_path / 'run'}",
+        "-p",
+        "ros.diagnostics_period:=0.2",
+        "-p",
+        "torch_threads:=1",
+    )
     n = ros_node.node
     img_pub = n.create_publisher(Image, "/env0/camera/image_raw", qos("training"))
     step_pub = n.create_publisher(Float64MultiArray, "/env0/step", qos("training"))
     actions = []
-    act_sub = n.create_subscription(Float64MultiArray, "/env0/action",
-                                    lambda m: actions.append((rc.decode_action(m), list(m.data))), qos("training"))
+    act_sub = n.create_subscription(
+        Float64MultiArray,
+        "/env0/action",
+        lambda m: actions.append((rc.decode_action(m), list(m.data))),
+        qos("training"),
+    )
     diag = {}
 
     def on_diag(m):
@@ -36,8 +55,14 @@ def test_learner_pairs_rejects_malformed_and_answers_duplicates(node_procs, ros_
                 diag.update({kv.key: kv.value for kv in st.values})
 
     n.create_subscription(DiagnosticArray, "/diagnostics", on_diag, qos("diagnostics"))
-    ros_node.wait(lambda: img_pub.get_subscription_count() and step_pub.get_subscription_count()
-                  and act_sub.get_publisher_count(), 90, "the learner's topics to match", procs=(learner,))
+    ros_node.wait(
+        lambda: (
+            img_pub.get_subscription_count() and step_pub.get_subscription_count() and act_sub.get_publisher_count()
+        ),
+        90,
+        "the learner's topics to match",
+        procs=(learner,),
+    )
 
     uid = 4242
     codec = rc.ObsCodec((36, 36, 3), np.uint8)

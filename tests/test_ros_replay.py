@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 import yaml
 
+from ppod_ros.core.sessions.pairing import StepPairer
+
 pytestmark = pytest.mark.ros
 
 ENV = "ppod_ros/Corridor-v0"
@@ -14,7 +16,7 @@ ENV = "ppod_ros/Corridor-v0"
 
 def _demo_dir(tmp_path):
     from ppod_ros.envs.scripted import make_demos
-    from ppod_ros.core.episode import write_episode
+    from ppod_ros.io.bags import write_episode
 
     d = tmp_path / "demos"
     d.mkdir()
@@ -28,24 +30,39 @@ def _demo_dir(tmp_path):
 def test_replayed_episode_looks_like_a_live_one(node_procs, ros_node, tmp_path):
     from std_msgs.msg import Float64MultiArray
 
-    from ppod_ros.ros import codecs as rc
-    from ppod_ros.core.protocol import ActionMsg
     from ppod_ros.algo.replay import ReplayStore
+    from ppod_ros.core.config import ReplayConfig
+    from ppod_ros.core.protocol import ActionMsg
+    from ppod_ros.ros import codecs as rc
     from ppod_ros.ros.topics import TOPICS, qos
 
     demo_dir, demo = _demo_dir(tmp_path)
     run_dir = tmp_path / "run"
     params = tmp_path / "params.yaml"
-    params.write_text(yaml.safe_dump({"/**": {"ros__parameters": {
-        "env_id": ENV, "num_envs": 1, "seed": 1, "algo": "ppod", "demo_dir": str(demo_dir),
-        "run_dir": str(run_dir), "replay": {"rho": 0.5, "phi": 0.25},
-        "ros": {"resend_timeout": 0.5, "diagnostics_period": 0.5}}}}))
-    sim = node_procs("sim_node.main", "--params-file", params)
-    replay = node_procs("replay_node.main", "--params-file", params)
+    params.write_text(
+        yaml.safe_dump(
+            {
+                "/**": {
+                    "ros__parameters": {
+                        "env_id": ENV,
+                        "num_envs": 1,
+                        "seed": 1,
+                        "algo": "ppod",
+                        "demo_dir": str(demo_dir),
+                        "run_dir": str(run_dir),
+                        "replay": {"rho": 0.5, "phi": 0.25},
+                        "ros": {"resend_timeout": 0.5, "diagnostics_period": 0.5},
+                    }
+                }
+            }
+        )
+    )
+    sim = node_procs("sim_node.node", "--params-file", params)
+    replay = node_procs("replay_node.node", "--params-file", params)
 
     n = ros_node.node
     codec = rc.ObsCodec((12,), np.float32)
-    pairer = rc.StepPairer()
+    pairer = StepPairer()
     episodes: dict[int, list] = {}
     order: list[int] = []
     pub = n.create_publisher(Float64MultiArray, "/env0/action", qos("training"))
@@ -62,23 +79,34 @@ def test_replayed_episode_looks_like_a_live_one(node_procs, ros_node, tmp_path):
         a = ActionMsg(step.episode, step.t, np.array([float(rng.integers(0, 4))]), -1.386, 0.01 * step.t)
         pub.publish(rc.encode_action(a))
 
-    subs = [n.create_subscription(Float64MultiArray, "/env0/state",
-                                  lambda m: handle(pairer.add_obs(0, *codec.decode(m))), qos("training")),
-            n.create_subscription(Float64MultiArray, "/env0/step",
-                                  lambda m: handle(pairer.add_record(0, rc.decode_step(m))), qos("training"))]
+    _subs = [  # kept for the test's lifetime
+        n.create_subscription(
+            Float64MultiArray, "/env0/state", lambda m: handle(pairer.add_obs(0, *codec.decode(m))), qos("training")
+        ),
+        n.create_subscription(
+            Float64MultiArray, "/env0/step", lambda m: handle(pairer.add_record(0, rc.decode_step(m))), qos("training")
+        ),
+    ]
 
     def is_replay(steps):
-        return (len(steps) == len(demo) + 1 and all(s.logp == 0.0 for s in steps[1:])
-                and np.array_equal(np.stack([s.obs for s in steps]), demo.obs)
-                and np.array_equal(np.stack([s.action for s in steps[1:]]), demo.actions))
+        return (
+            len(steps) == len(demo) + 1
+            and all(s.logp == 0.0 for s in steps[1:])
+            and np.array_equal(np.stack([s.obs for s in steps]), demo.obs)
+            and np.array_equal(np.stack([s.action for s in steps[1:]]), demo.actions)
+        )
 
     def finished():
         done = [u for u in order if episodes[u][-1].done]
         kinds = {is_replay(episodes[u]) for u in done}
         return len(done) >= 3 and kinds == {True, False}
 
-    ros_node.wait(finished, 90, lambda: f"a replayed and a live episode (got {[len(episodes[u]) for u in order]}):\n"
-                                        f"{replay.output()[-3000:]}", procs=(sim, replay))
+    ros_node.wait(
+        finished,
+        90,
+        lambda: f"a replayed and a live episode (got {[len(episodes[u]) for u in order]}):\n{replay.output()[-3000:]}",
+        procs=(sim, replay),
+    )
 
     # the same topics, the same types, whoever publishes: the sim and the replay node
     for key in ("state", "step"):
@@ -101,7 +129,7 @@ def test_replayed_episode_looks_like_a_live_one(node_procs, ros_node, tmp_path):
     out = replay.output()
     assert "rejected demonstration" in out and "other_task.mcap" in out, out
     assert out.count("dropped (nan)") == 1, out
-    store = ReplayStore.load(run_dir / "replay", {"rho": 0.5, "phi": 0.25})
+    store = ReplayStore.load(run_dir / "replay", ReplayConfig(rho=0.5, phi=0.25))
     s = store.stats()
     assert s["n_demos"] == 1 and s["dv_size"] >= 1
     for ep in store.dv_episodes():  # live failures, recorded with the learner's values

@@ -7,15 +7,23 @@ import numpy as np
 import pytest
 import yaml
 
+from ppod_ros.core.sessions.pairing import StepPairer
+
 pytestmark = pytest.mark.ros
 
 
 def _params_file(tmp_path, **ros):
-    doc = {"/**": {"ros__parameters": {
-        "env_id": "ppod_ros/Corridor-v0", "num_envs": 2, "seed": 3,
-        "env_kwargs": {"max_steps": 6},
-        "ros": {"resend_timeout": 0.5, "diagnostics_period": 0.2, **ros},
-    }}}
+    doc = {
+        "/**": {
+            "ros__parameters": {
+                "env_id": "ppod_ros/Corridor-v0",
+                "num_envs": 2,
+                "seed": 3,
+                "env_kwargs": {"max_steps": 6},
+                "ros": {"resend_timeout": 0.5, "diagnostics_period": 0.2, **ros},
+            }
+        }
+    }
     path = tmp_path / "sim_params.yaml"
     path.write_text(yaml.safe_dump(doc))
     return path
@@ -26,15 +34,16 @@ def test_sim_lockstep_remap_params_and_malformed_input(node_procs, ros_node, tmp
     from std_msgs.msg import Float64MultiArray
     from std_srvs.srv import Trigger
 
-    from ppod_ros.ros import codecs as rc
     from ppod_ros.core.protocol import ActionMsg
+    from ppod_ros.ros import codecs as rc
     from ppod_ros.ros.topics import qos
 
-    sim = node_procs("sim_node.main", "--params-file", _params_file(tmp_path), "-r", "__ns:=/robot",
-                     "-p", "ros.slot_prefix:=slot")
+    sim = node_procs(
+        "sim_node.node", "--params-file", _params_file(tmp_path), "-r", "__ns:=/robot", "-p", "ros.slot_prefix:=slot"
+    )
     n = ros_node.node
     codec = rc.ObsCodec((12,), np.float32)
-    pairer = rc.StepPairer()
+    pairer = StepPairer()
     steps = []
 
     def on_state(m):
@@ -54,14 +63,19 @@ def test_sim_lockstep_remap_params_and_malformed_input(node_procs, ros_node, tmp
             if st.name == "ppod/sim_node":
                 diag.update({kv.key: kv.value for kv in st.values})
 
-    subs = [n.create_subscription(Float64MultiArray, "/robot/slot1/state", on_state, qos("training")),
-            n.create_subscription(Float64MultiArray, "/robot/slot1/step", on_step, qos("training")),
-            n.create_subscription(DiagnosticArray, "/diagnostics", on_diag, qos("diagnostics"))]
+    subs = [
+        n.create_subscription(Float64MultiArray, "/robot/slot1/state", on_state, qos("training")),
+        n.create_subscription(Float64MultiArray, "/robot/slot1/step", on_step, qos("training")),
+        n.create_subscription(DiagnosticArray, "/diagnostics", on_diag, qos("diagnostics")),
+    ]
     pub = n.create_publisher(Float64MultiArray, "/robot/slot1/action", qos("training"))
     reset = n.create_client(Trigger, "/robot/slot1/reset")
     assert reset.wait_for_service(timeout_sec=30.0), sim.output()
-    ros_node.wait(lambda: pub.get_subscription_count() > 0 and all(s.get_publisher_count() > 0 for s in subs[:2]),
-                  15, "the sim's topics to match")
+    ros_node.wait(
+        lambda: pub.get_subscription_count() > 0 and all(s.get_publisher_count() > 0 for s in subs[:2]),
+        15,
+        "the sim's topics to match",
+    )
     names = {name for name, _ in n.get_topic_names_and_types()}
     assert "/robot/slot0/step" in names and not any(x.startswith("/env") for x in names)  # remapped
 
@@ -113,8 +127,11 @@ def test_sim_lockstep_remap_params_and_malformed_input(node_procs, ros_node, tmp
     send(7, 0)  # nothing pending any more
 
     want = ("dropped/nan", "dropped/range", "dropped/size", "dropped/not_pending")
-    ros_node.wait(lambda: all(k in diag for k in want) and diag["dropped/not_pending"] == "2", 10,
-                  f"drop counters in /diagnostics (have {diag})")
+    ros_node.wait(
+        lambda: all(k in diag for k in want) and diag["dropped/not_pending"] == "2",
+        10,
+        f"drop counters in /diagnostics (have {diag})",
+    )
     assert int(diag["resends"]) >= 1
     assert sim.alive()
     out = sim.output()
@@ -123,7 +140,7 @@ def test_sim_lockstep_remap_params_and_malformed_input(node_procs, ros_node, tmp
 
 
 def test_sim_rejects_unknown_parameter(node_procs, tmp_path):
-    sim = node_procs("sim_node.main", "-p", "env_id:=ppod_ros/Corridor-v0", "-p", "ppo.clipp:=0.1")
+    sim = node_procs("sim_node.node", "-p", "env_id:=ppod_ros/Corridor-v0", "-p", "ppo.clipp:=0.1")
     assert sim.proc.wait(60) == 2
     assert "ppo.clipp" in sim.output()
 
@@ -137,22 +154,35 @@ def test_sim_realtime_teleop_on_cmd_vel(node_procs, ros_node):
     from std_msgs.msg import Float64MultiArray
     from std_srvs.srv import Trigger
 
-    from ppod_ros.ros import codecs as rc
     from ppod_ros.envs.teleop import twist_to_action
+    from ppod_ros.ros import codecs as rc
     from ppod_ros.ros.topics import qos
 
-    sim = node_procs("sim_node.main", "-p", "env_id:=ppod_ros/OneBoxEasyMini-v0", "-p", "num_envs:=1",
-                     "-p", "ros.mode:=realtime", "-p", "ros.rate_hz:=20.0", "-p", "ros.preview_hz:=5.0")
+    sim = node_procs(
+        "sim_node.node",
+        "-p",
+        "env_id:=ppod_ros/OneBoxEasyMini-v0",
+        "-p",
+        "num_envs:=1",
+        "-p",
+        "ros.mode:=realtime",
+        "-p",
+        "ros.rate_hz:=20.0",
+        "-p",
+        "ros.preview_hz:=5.0",
+    )
     n = ros_node.node
     steps, previews = [], []
-    sub = n.create_subscription(Float64MultiArray, "/env0/step", lambda m: steps.append((time.monotonic(), rc.decode_step(m))),
-                                qos("training"))
+    sub = n.create_subscription(
+        Float64MultiArray, "/env0/step", lambda m: steps.append((time.monotonic(), rc.decode_step(m))), qos("training")
+    )
     n.create_subscription(Image, "/env0/camera/preview", previews.append, qos("preview"))
     pub = n.create_publisher(Twist, "/env0/cmd_vel", 10)  # a plain reliable tele-op publisher
     reset = n.create_client(Trigger, "/env0/reset")
     assert ros_node.call(reset, Trigger.Request(), timeout=60).success
-    ros_node.wait(lambda: pub.get_subscription_count() and sub.get_publisher_count(), 20, "cmd_vel to match",
-                  procs=(sim,))
+    ros_node.wait(
+        lambda: pub.get_subscription_count() and sub.get_publisher_count(), 20, "cmd_vel to match", procs=(sim,)
+    )
     tw = Twist()
     tw.linear.x, tw.angular.z = 1.0, 0.5  # forward + left
     t0 = time.monotonic()

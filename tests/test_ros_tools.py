@@ -14,14 +14,28 @@ pytestmark = pytest.mark.ros
 def test_topic_and_node_tools(node_procs, ros_node, ros_env, ros_domain):
     from std_srvs.srv import Trigger
 
-    sim = node_procs("sim_node.main", "-p", "env_id:=ppod_ros/Corridor-v0", "-p", "num_envs:=2",
-                     "-p", "ros.diagnostics_period:=0.2", "-p", "ros.resend_timeout:=0.3")
+    sim = node_procs(
+        "sim_node.node",
+        "-p",
+        "env_id:=ppod_ros/Corridor-v0",
+        "-p",
+        "num_envs:=2",
+        "-p",
+        "ros.diagnostics_period:=0.2",
+        "-p",
+        "ros.resend_timeout:=0.3",
+    )
     reset = ros_node.node.create_client(Trigger, "/env1/reset")
     assert ros_node.call(reset, Trigger.Request(), timeout=60).success  # the step is then re-sent every 0.3 s
 
     def ppod(*args, timeout=60):
-        r = subprocess.run([sys.executable, "-m", "ppod_ros.tools.cli", *args, "--domain-id", str(ros_domain)],
-                           env=ros_env, capture_output=True, text=True, timeout=timeout)
+        r = subprocess.run(
+            [sys.executable, "-m", "ppod_ros.tools.cli", *args, "--domain-id", str(ros_domain)],
+            env=ros_env,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+        )
         assert r.returncode == 0, f"ppod {' '.join(args)} -> {r.returncode}\n{r.stdout}\n{r.stderr}"
         return r.stdout
 
@@ -55,7 +69,23 @@ def test_topic_and_node_tools(node_procs, ros_node, ros_env, ros_domain):
             break
     assert "/sim_node" in out.split() and not any(line.startswith("/_") for line in out.split())
 
-    r = subprocess.run([sys.executable, "-m", "ppod_ros.tools.cli", "topic", "info", "/no/such/topic", "--timeout", "0.5",
-                        "--domain-id", str(ros_domain)], env=ros_env, capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "ppod_ros.tools.cli",
+            "topic",
+            "info",
+            "/no/such/topic",
+            "--timeout",
+            "0.5",
+            "--domain-id",
+            str(ros_domain),
+        ],
+        env=ros_env,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert r.returncode == 1 and "Unknown topic" in r.stderr
     assert sim.alive()

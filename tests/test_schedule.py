@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ppod_ros.core.episode import Episode
 from ppod_ros.algo.replay import ReplayStore, Schedule
+from ppod_ros.core.config import ReplayConfig
+from ppod_ros.core.episode import Episode
 
 
 def ep(value=0.0, ret=0.0, T=4) -> Episode:
@@ -14,8 +15,16 @@ def ep(value=0.0, ret=0.0, T=4) -> Episode:
     r[-1] = ret
     term = np.zeros(T, bool)
     term[-1] = True
-    return Episode(obs=np.zeros((T + 1, 2), np.float32), actions=np.zeros((T, 1)), rewards=r, terminated=term,
-                   truncated=np.zeros(T, bool), logps=np.zeros(T), values=np.full(T + 1, float(value)), meta={})
+    return Episode(
+        obs=np.zeros((T + 1, 2), np.float32),
+        actions=np.zeros((T, 1)),
+        rewards=r,
+        terminated=term,
+        truncated=np.zeros(T, bool),
+        logps=np.zeros(T),
+        values=np.full(T + 1, float(value)),
+        meta={},
+    )
 
 
 def test_eq5_one_step():
@@ -34,7 +43,9 @@ def test_divides_by_dv_capacity_not_dr_capacity():
     assert s.rho != pytest.approx(0.1 + 0.3 / 51, abs=1e-9)
 
 
-@pytest.mark.parametrize("rho0,phi0,dv0,dr0", [(0.1, 0.3, 50, 1), (0.0, 0.5, 7, 3), (0.3, 0.0, 10, 41), (0.2, 0.8, 1, 0)])
+@pytest.mark.parametrize(
+    "rho0,phi0,dv0,dr0", [(0.1, 0.3, 50, 1), (0.0, 0.5, 7, 3), (0.3, 0.0, 10, 41), (0.2, 0.8, 1, 0)]
+)
 def test_sequence_equals_closed_form_and_stops_at_clip(rho0, phi0, dv0, dr0):
     s = Schedule(rho0, phi0, dv0, dr0)
     total = s.total_capacity
@@ -43,8 +54,11 @@ def test_sequence_equals_closed_form_and_stops_at_clip(rho0, phi0, dv0, dr0):
         assert changed == (n <= dv0)
         c = s.after(n)
         assert s.rho == pytest.approx(c.rho, abs=1e-12) and s.phi == pytest.approx(c.phi, abs=1e-12)
-        assert (s.dv_capacity, s.dr_capacity, s.n_successes) == (c.dv_capacity, c.dr_capacity, c.n_successes) == (
-            max(dv0 - n, 0), dr0 + min(n, dv0), n)
+        assert (
+            (s.dv_capacity, s.dr_capacity, s.n_successes)
+            == (c.dv_capacity, c.dr_capacity, c.n_successes)
+            == (max(dv0 - n, 0), dr0 + min(n, dv0), n)
+        )
         assert s.total_capacity == total
         assert s.phi >= 0.0 and s.rho <= rho0 + phi0 and s.dv_capacity >= 0 and s.dr_capacity >= 0
         assert s.rho + s.phi == pytest.approx(rho0 + phi0, abs=1e-12)
@@ -78,7 +92,7 @@ def test_validation_and_state_roundtrip():
 
 
 def test_store_steps_schedule_once_per_success_only():
-    st = ReplayStore(dict(rho=0.1, phi=0.3, dv_capacity=4, dr_capacity=5, seed=0))
+    st = ReplayStore(ReplayConfig(rho=0.1, phi=0.3, dv_capacity=4, dr_capacity=5), seed=0)
     assert (st.dv_capacity, st.dr_capacity, st.dr_max) == (4, 1, 5)  # |D_R| starts at |D| - |D_V|_0
     st.add_demo(ep(ret=1.0))
     assert st.n_successes == 0 and st.rho == 0.1  # a demonstration is not a success of the agent
@@ -95,7 +109,7 @@ def test_store_steps_schedule_once_per_success_only():
 
 
 def test_capacity_shrink_evicts_lowest_priority():
-    st = ReplayStore(dict(rho=0.1, phi=0.3, dv_capacity=4, dr_capacity=5, seed=0))
+    st = ReplayStore(ReplayConfig(rho=0.1, phi=0.3, dv_capacity=4, dr_capacity=5), seed=0)
     for v in (0.4, 0.1, 0.9, 0.2):
         assert st.add_episode(ep(value=v)) == "dv"
     assert sorted(st.dv_priorities()) == [0.1, 0.2, 0.4, 0.9]

@@ -47,8 +47,7 @@ def check_episode(ep: Episode, obs_shape, obs_dtype, act_dim):
     assert isinstance(m["success"], bool) and isinstance(m["seed"], int)
 
 
-@pytest.mark.parametrize("env_id,controller,seed,shape,dtype,act_dim", CASES,
-                         ids=[c[0] for c in CASES])
+@pytest.mark.parametrize("env_id,controller,seed,shape,dtype,act_dim", CASES, ids=[c[0] for c in CASES])
 def test_record_episode_success_and_format(env_id, controller, seed, shape, dtype, act_dim):
     env = gym.make(env_id)
     ep = record_episode(env, controller, seed, env_id)
@@ -68,8 +67,7 @@ def test_recorded_episode_replays_exactly():
         assert np.array_equal(obs, ep.obs[0])
         space = env.action_space
         for t in range(len(ep)):
-            a = int(ep.actions[t, 0]) if isinstance(space, gym.spaces.Discrete) \
-                else ep.actions[t].astype(np.float32)
+            a = int(ep.actions[t, 0]) if isinstance(space, gym.spaces.Discrete) else ep.actions[t].astype(np.float32)
             obs, r, term, trunc, _ = env.step(a)
             assert np.array_equal(obs, ep.obs[t + 1]) and r == ep.rewards[t]
             assert (term, trunc) == (ep.terminated[t], ep.truncated[t])

@@ -7,6 +7,7 @@ from gymnasium.spaces import Discrete
 
 from ppod_ros.algo.models import build_model
 from ppod_ros.algo.storage import RolloutStorage
+from ppod_ros.core.config import ModelConfig
 
 SMALL_IMG = (40, 40, 6)
 
@@ -14,15 +15,33 @@ SMALL_IMG = (40, 40, 6)
 def _fill(st, **over):
     """Insert one row per step for all envs from (T, N) arrays."""
     T, N = st.num_steps, st.num_envs
-    d = dict(obs=np.zeros((T, N, *st.obs_shape), st.obs_dtype), starts=np.zeros((T, N)),
-             actions=np.zeros((T, N, st.action_dim)), logps=np.zeros((T, N)), values=np.zeros((T, N)),
-             rewards=np.zeros((T, N)), terminated=np.zeros((T, N), bool), truncated=np.zeros((T, N), bool),
-             final_values=np.zeros((T, N)))
+    d = dict(
+        obs=np.zeros((T, N, *st.obs_shape), st.obs_dtype),
+        starts=np.zeros((T, N)),
+        actions=np.zeros((T, N, st.action_dim)),
+        logps=np.zeros((T, N)),
+        values=np.zeros((T, N)),
+        rewards=np.zeros((T, N)),
+        terminated=np.zeros((T, N), bool),
+        truncated=np.zeros((T, N), bool),
+        final_values=np.zeros((T, N)),
+    )
     d.update(over)
     ids = np.arange(N)
     for t in range(T):
-        st.insert(ids, d["obs"][t], None, d["starts"][t], d["actions"][t], d["logps"][t], d["values"][t],
-                  d["rewards"][t], d["terminated"][t], d["truncated"][t], d["final_values"][t])
+        st.insert(
+            ids,
+            d["obs"][t],
+            None,
+            d["starts"][t],
+            d["actions"][t],
+            d["logps"][t],
+            d["values"][t],
+            d["rewards"][t],
+            d["terminated"][t],
+            d["truncated"][t],
+            d["final_values"][t],
+        )
 
 
 def test_gae_termination_truncation_and_cut():
@@ -41,11 +60,11 @@ def test_gae_termination_truncation_and_cut():
     gamma, lam = 0.9, 0.8
     st.compute_returns(np.array([0.6, 2.0]), gamma, lam)
     # hand computation, env 0 (gamma * lam = 0.72)
-    d4 = 1 + 0.9 * 0.6 - 0.1          # 1.44, bootstrap from last_values
-    d3 = 0 + 0.9 * 0.7 - 0.2          # 0.43, truncated: final value, no carry
-    d2 = 2 + 0.9 * 0.2 - 0.3          # 1.88
-    d1 = 0 - 0.4                      # terminated: no bootstrap
-    d0 = 1 + 0.9 * 0.4 - 0.5          # 0.86
+    d4 = 1 + 0.9 * 0.6 - 0.1  # 1.44, bootstrap from last_values
+    d3 = 0 + 0.9 * 0.7 - 0.2  # 0.43, truncated: final value, no carry
+    d2 = 2 + 0.9 * 0.2 - 0.3  # 1.88
+    d1 = 0 - 0.4  # terminated: no bootstrap
+    d0 = 1 + 0.9 * 0.4 - 0.5  # 0.86
     expected0 = [d0 + 0.72 * d1, d1, d2 + 0.72 * d3, d3, d4]
     assert np.allclose(expected0, [0.572, -0.4, 2.1896, 0.43, 1.44])
     np.testing.assert_allclose(st.advantages[:, 0], expected0, rtol=1e-6)
@@ -61,8 +80,14 @@ def test_gae_termination_truncation_and_cut():
 
 def test_gae_terminated_wins_over_truncated():
     st = RolloutStorage(2, 1, (1,), np.float32, 1, 0)
-    _fill(st, rewards=np.ones((2, 1)), values=np.zeros((2, 1)), terminated=np.array([[True], [False]]),
-          truncated=np.array([[True], [False]]), final_values=np.full((2, 1), 5.0))
+    _fill(
+        st,
+        rewards=np.ones((2, 1)),
+        values=np.zeros((2, 1)),
+        terminated=np.array([[True], [False]]),
+        truncated=np.array([[True], [False]]),
+        final_values=np.full((2, 1), 5.0),
+    )
     st.compute_returns(np.zeros(1), 0.99, 0.95)
     assert st.advantages[0, 0] == pytest.approx(1.0)
 
@@ -70,8 +95,19 @@ def test_gae_terminated_wins_over_truncated():
 def test_per_env_pointers_and_full():
     st = RolloutStorage(3, 3, (2,), np.float32, 1, 4)
     assert not st.full
-    st.insert([0, 2], np.ones((2, 2)), np.full((2, 4), 7.0), [1, 1], [[1], [2]], [0, 0], [0, 0], [1.0, 2.0],
-              [False, False], [False, False], None)
+    st.insert(
+        [0, 2],
+        np.ones((2, 2)),
+        np.full((2, 4), 7.0),
+        [1, 1],
+        [[1], [2]],
+        [0, 0],
+        [0, 0],
+        [1.0, 2.0],
+        [False, False],
+        [False, False],
+        None,
+    )
     st.insert([2], np.full((1, 2), 3.0), np.zeros((1, 4)), [0], [[5]], [-1.0], [0.5], [9.0], [False], [True], [0.25])
     assert st.ptr.tolist() == [1, 0, 2]
     assert st.rewards[:, 2].tolist() == [2.0, 9.0, 0.0]
@@ -83,17 +119,50 @@ def test_per_env_pointers_and_full():
     with pytest.raises(RuntimeError, match="full"):
         st.insert([2], np.zeros((1, 2)), np.zeros((1, 4)), [0], [[0]], [0], [0], [0], [False], [False], None)
     with pytest.raises(ValueError, match="duplicate"):
-        st.insert([0, 0], np.zeros((2, 2)), np.zeros((2, 4)), [0, 0], [[0], [0]], [0, 0], [0, 0], [0, 0],
-                  [False] * 2, [False] * 2, None)
+        st.insert(
+            [0, 0],
+            np.zeros((2, 2)),
+            np.zeros((2, 4)),
+            [0, 0],
+            [[0], [0]],
+            [0, 0],
+            [0, 0],
+            [0, 0],
+            [False] * 2,
+            [False] * 2,
+            None,
+        )
     with pytest.raises(RuntimeError, match="full rollout"):
         st.compute_returns(np.zeros(3), 0.99, 0.95)
     for _ in range(2):
-        st.insert([0, 1], np.zeros((2, 2)), np.zeros((2, 4)), [0, 0], [[0], [0]], [0, 0], [0, 0], [0, 0],
-                  [False] * 2, [False] * 2, None)
+        st.insert(
+            [0, 1],
+            np.zeros((2, 2)),
+            np.zeros((2, 4)),
+            [0, 0],
+            [[0], [0]],
+            [0, 0],
+            [0, 0],
+            [0, 0],
+            [False] * 2,
+            [False] * 2,
+            None,
+        )
     assert st.env_full(0) and not st.full
     with pytest.raises(RuntimeError):
-        st.insert([0, 1], np.zeros((2, 2)), np.zeros((2, 4)), [0, 0], [[0], [0]], [0, 0], [0, 0], [0, 0],
-                  [False] * 2, [False] * 2, None)
+        st.insert(
+            [0, 1],
+            np.zeros((2, 2)),
+            np.zeros((2, 4)),
+            [0, 0],
+            [[0], [0]],
+            [0, 0],
+            [0, 0],
+            [0, 0],
+            [False] * 2,
+            [False] * 2,
+            None,
+        )
     st.insert([1], np.zeros((1, 2)), np.zeros((1, 4)), [0], [[0]], [0], [0], [0], [False], [False], None)
     assert st.full
     st.reset()
@@ -105,9 +174,19 @@ def test_uint8_storage_and_torch_inputs():
     assert st.obs.dtype == np.uint8 and st.obs.nbytes == 2 * 2 * 8 * 8 * 6
     frames = torch.randint(0, 256, (2, 2, 8, 8, 6), dtype=torch.uint8)
     for t in range(2):
-        st.insert(torch.arange(2), frames[t], torch.randn(2, 3), torch.ones(2), torch.zeros(2, 1),
-                  torch.zeros(2), torch.zeros(2), torch.zeros(2), torch.zeros(2, dtype=torch.bool),
-                  torch.zeros(2, dtype=torch.bool), torch.zeros(2))
+        st.insert(
+            torch.arange(2),
+            frames[t],
+            torch.randn(2, 3),
+            torch.ones(2),
+            torch.zeros(2, 1),
+            torch.zeros(2),
+            torch.zeros(2),
+            torch.zeros(2),
+            torch.zeros(2, dtype=torch.bool),
+            torch.zeros(2, dtype=torch.bool),
+            torch.zeros(2),
+        )
     assert np.array_equal(st.obs, frames.numpy())
     st.compute_returns(torch.zeros(2), 0.99, 0.95)
     for recurrent in (False, True):
@@ -120,16 +199,28 @@ def _random_storage(T=6, N=4, H=3, seed=0):
     st = RolloutStorage(T, N, (2,), np.float32, 1, H)
     obs = np.stack(np.meshgrid(np.arange(T), np.arange(N), indexing="ij"), -1).astype(np.float32)  # (t, env)
     for t in range(T):
-        st.insert(np.arange(N), obs[t], rng.normal(size=(N, H)), rng.random(N) < 0.2, rng.integers(0, 3, (N, 1)),
-                  rng.normal(size=N), rng.normal(size=N), rng.normal(size=N), rng.random(N) < 0.1,
-                  np.zeros(N, bool), None)
+        st.insert(
+            np.arange(N),
+            obs[t],
+            rng.normal(size=(N, H)),
+            rng.random(N) < 0.2,
+            rng.integers(0, 3, (N, 1)),
+            rng.normal(size=N),
+            rng.normal(size=N),
+            rng.normal(size=N),
+            rng.random(N) < 0.1,
+            np.zeros(N, bool),
+            None,
+        )
     st.compute_returns(rng.normal(size=N), 0.99, 0.95)
     return st
 
 
 def test_feedforward_minibatches_cover_everything_once():
     st = _random_storage()
-    mbs = list(st.minibatches(4, recurrent=False, normalize_advantages=False, generator=torch.Generator().manual_seed(1)))
+    mbs = list(
+        st.minibatches(4, recurrent=False, normalize_advantages=False, generator=torch.Generator().manual_seed(1))
+    )
     assert len(mbs) == 4
     seen = torch.cat([mb["obs"].reshape(-1, 2) for mb in mbs])
     assert seen.shape == (24, 2)
@@ -174,7 +265,7 @@ def test_recurrent_minibatches_reproduce_rollout_logps_and_values():
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     T, N = 30, 5
-    model = build_model(SMALL_IMG, np.uint8, Discrete(9), {"gru_hidden": 32})
+    model = build_model(SMALL_IMG, np.uint8, Discrete(9), ModelConfig(gru_hidden=32))
     st = RolloutStorage(T, N, SMALL_IMG, np.uint8, 1, model.hidden_size)
     hidden = model.initial_state(N) + 0.3  # stale state, masked by the first start
     start = np.ones(N, np.float32)
@@ -192,8 +283,7 @@ def test_recurrent_minibatches_reproduce_rollout_logps_and_values():
         done = t_in_ep[ids] >= ep_len[ids]
         trunc = done & (rng.random(ids.size) < 0.5)
         term = done & ~trunc
-        st.insert(ids, obs, h_in, start[ids], a, lp, v, rng.random(ids.size), term, trunc,
-                  rng.normal(size=ids.size))
+        st.insert(ids, obs, h_in, start[ids], a, lp, v, rng.random(ids.size), term, trunc, rng.normal(size=ids.size))
         start[ids] = done.astype(np.float32)
         t_in_ep[ids[done]] = 0
     assert st.starts[1:].sum() >= 5  # resets in the middle of the rollout

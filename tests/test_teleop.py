@@ -6,16 +6,22 @@ import numpy as np
 import pytest
 
 from ppod_ros.envs.arena import TASKS, ArenaEnv, action_parts, task_name
-from ppod_ros.envs.arena_tools import (ALL_TASK_NAMES, DATA_DIR, demo_path, main, make_arena_demos,
-                                       record_teleop_episode, replay_states)
+from ppod_ros.envs.arena_tools import (
+    ALL_TASK_NAMES,
+    DATA_DIR,
+    demo_path,
+    main,
+    make_arena_demos,
+    record_teleop_episode,
+    replay_states,
+)
 from ppod_ros.envs.teleop import ArenaTeleop, action_to_twist, plan_path, twist_to_action
 
 
 # -- cmd_vel mapping -------------------------------------------------------------------------------
 def test_twist_to_action_table():
     # REP 103: +linear.x forward, +angular.z counter-clockwise (left); index = 3 * move + turn
-    cases = {(0, 0): 0, (0, -1): 1, (0, 1): 2, (1, 0): 3, (1, -1): 4, (1, 1): 5, (-1, 0): 6,
-             (-1, -1): 7, (-1, 1): 8}
+    cases = {(0, 0): 0, (0, -1): 1, (0, 1): 2, (1, 0): 3, (1, -1): 4, (1, 1): 5, (-1, 0): 6, (-1, -1): 7, (-1, 1): 8}
     for (lx, az), a in cases.items():
         assert twist_to_action(0.5 * lx, 0.8 * az) == a
     assert twist_to_action(0.04, -0.04) == 0  # inside the dead band
@@ -35,8 +41,9 @@ def test_twist_speeds_are_the_robots():
     from ppod_ros.envs.teleop import BACKWARD_SPEED, FORWARD_SPEED, TURN_RATE
 
     ag = AgentParams()
-    assert (FORWARD_SPEED, BACKWARD_SPEED, TURN_RATE) == pytest.approx((ag.forward_speed, ag.backward_speed,
-                                                                        ag.turn_rate))
+    assert (FORWARD_SPEED, BACKWARD_SPEED, TURN_RATE) == pytest.approx(
+        (ag.forward_speed, ag.backward_speed, ag.turn_rate)
+    )
 
 
 def test_positive_angular_z_turns_left_in_the_env():
@@ -108,9 +115,11 @@ def test_act_and_twist_take_the_same_decisions():
             act = a.act(info)
             lx, az = b.twist(info)
             assert twist_to_action(lx, az) == act
-            assert (lx, az) == pytest.approx(action_to_twist(act, env.arena.agent.forward_speed,
-                                                             env.arena.agent.backward_speed,
-                                                             env.arena.agent.turn_rate))
+            assert (lx, az) == pytest.approx(
+                action_to_twist(
+                    act, env.arena.agent.forward_speed, env.arena.agent.backward_speed, env.arena.agent.turn_rate
+                )
+            )
             _, _, te, tr, info = env.step(act)
     finally:
         env.close()
@@ -119,7 +128,7 @@ def test_act_and_twist_take_the_same_decisions():
 # -- demonstrations --------------------------------------------------------------------------------
 @pytest.mark.parametrize("name", ALL_TASK_NAMES)
 def test_shipped_demonstration(name):
-    from ppod_ros.core.episode import read_episode
+    from ppod_ros.io.bags import read_episode
 
     path = DATA_DIR / name / "demo_000.mcap"
     assert path.exists(), f"{path} missing: run `ppod arena demos`"
@@ -140,7 +149,7 @@ def test_shipped_demonstration(name):
 
 
 def test_first_observation_of_the_demo_is_the_reset_frame():
-    from ppod_ros.core.episode import read_episode
+    from ppod_ros.io.bags import read_episode
 
     name = "one_box_easy_mini"
     ep = read_episode(DATA_DIR / name / "demo_000.mcap")
@@ -155,7 +164,7 @@ def test_first_observation_of_the_demo_is_the_reset_frame():
 
 
 def test_make_arena_demos_and_cli(tmp_path):
-    from ppod_ros.core.episode import read_episode
+    from ppod_ros.io.bags import read_episode
 
     paths = make_arena_demos(tmp_path, tasks=["one_box_easy_mini"], seed=4, log=lambda *_: None)
     assert paths == [tmp_path / "one_box_easy_mini" / "demo_000.mcap"]
@@ -163,10 +172,11 @@ def test_make_arena_demos_and_cli(tmp_path):
     assert ep.meta["seed"] >= 4 and ep.meta["success"] and ep.meta["env_id"] == "ppod_ros/OneBoxEasyMini-v0"
     assert demo_path("one_box_easy_mini", tmp_path) == paths[0]
     # pictures from the CLI
-    assert main(["strip", "one_box_easy_mini", "--demo", str(paths[0]), "--frames", "4",
-                 "--out", str(tmp_path / "s.png")]) == 0
-    assert main(["trajectory", "one_box_easy_mini", "--demo", str(paths[0]),
-                 "--out", str(tmp_path / "t.png")]) == 0
+    assert (
+        main(["strip", "one_box_easy_mini", "--demo", str(paths[0]), "--frames", "4", "--out", str(tmp_path / "s.png")])
+        == 0
+    )
+    assert main(["trajectory", "one_box_easy_mini", "--demo", str(paths[0]), "--out", str(tmp_path / "t.png")]) == 0
     assert main(["layout", "--out", str(tmp_path)]) == 0
     for f in ("s.png", "t.png", "arena_layout.png"):
         assert (tmp_path / f).stat().st_size > 1000

@@ -11,7 +11,8 @@ import pytest
 import torch
 
 from ppod_ros.core.config import load_config
-from ppod_ros.trainer import Trainer, main as train_main
+from ppod_ros.trainer import Trainer
+from ppod_ros.trainer import main as train_main
 
 ROOT = Path(__file__).resolve().parents[1]
 QUIET = ["log.progress=false", "log.tensorboard=false"]
@@ -28,7 +29,14 @@ def params(model):
 @pytest.mark.parametrize("algo", ["ppo", "ppod"])
 def test_resume_is_bit_identical(tmp_path, algo):
     n, T = 4, 32
-    base = ["ppo.num_steps=32", "ppo.num_minibatches=2", "ppo.epochs=2", f"num_envs={n}", f"algo={algo}", "log.checkpoint_every=0"]
+    base = [
+        "ppo.num_steps=32",
+        "ppo.num_minibatches=2",
+        "ppo.epochs=2",
+        f"num_envs={n}",
+        f"algo={algo}",
+        "log.checkpoint_every=0",
+    ]
     # uninterrupted: 4 updates
     full = Trainer(cfg_for("test_corridor.yaml", tmp_path / "a", *base, f"total_frames={4 * n * T}"))
     full.run()
@@ -48,13 +56,23 @@ def test_resume_is_bit_identical(tmp_path, algo):
 
 
 def test_resume_without_checkpoint_is_a_clear_error(tmp_path, capsys):
-    rc = train_main([str(ROOT / "config" / "test_corridor.yaml"), "--resume", "--run-dir", str(tmp_path / "none"), "--no-progress"])
+    rc = train_main(
+        [str(ROOT / "config" / "test_corridor.yaml"), "--resume", "--run-dir", str(tmp_path / "none"), "--no-progress"]
+    )
     assert rc == 2
     assert "no checkpoint" in capsys.readouterr().err
 
 
 def test_checkpoints_written_every_n_updates(tmp_path):
-    cfg = cfg_for("test_corridor.yaml", tmp_path, "ppo.num_steps=16", "num_envs=2", "total_frames=96", "log.checkpoint_every=1", "log.tensorboard=true")
+    cfg = cfg_for(
+        "test_corridor.yaml",
+        tmp_path,
+        "ppo.num_steps=16",
+        "num_envs=2",
+        "total_frames=96",
+        "log.checkpoint_every=1",
+        "log.tensorboard=true",
+    )
     Trainer(cfg).run()
     assert (tmp_path / "checkpoint.pt").exists()
     assert (tmp_path / "replay" / "index.json").exists()
@@ -87,18 +105,41 @@ def test_ppod_solves_corridor_where_vanilla_ppo_never_succeeds(tmp_path):
 
 @pytest.mark.slow
 def test_gru_policy_solves_memory_task_feedforward_cannot(tmp_path):
-    common = ["env_id=ppod_ros/MemoryCue-v0", "num_envs=8", "ppo.num_steps=40", "ppo.num_minibatches=2", "ppo.epochs=4",
-              "ppo.lr=0.001", "ppo.entropy_coef=0.01", "ppo.gamma=0.99", "total_frames=40000", "algo=ppo", "log.window=200"]
-    gru = Trainer(cfg_for("cartpole.yaml", tmp_path / "gru", *common, "model.kind=cnn_gru", "model.gru_hidden=64")).run()
+    common = [
+        "env_id=ppod_ros/MemoryCue-v0",
+        "num_envs=8",
+        "ppo.num_steps=40",
+        "ppo.num_minibatches=2",
+        "ppo.epochs=4",
+        "ppo.lr=0.001",
+        "ppo.entropy_coef=0.01",
+        "ppo.gamma=0.99",
+        "total_frames=40000",
+        "algo=ppo",
+        "log.window=200",
+    ]
+    gru = Trainer(
+        cfg_for("cartpole.yaml", tmp_path / "gru", *common, "model.kind=cnn_gru", "model.gru_hidden=64")
+    ).run()
     # The feed-forward baseline sees the same image stream through an MLP (no memory).
-    ff = Trainer(cfg_for("cartpole.yaml", tmp_path / "ff", *common, "env_id=ppod_ros/MemoryCueVector-v0", "model.kind=mlp")).run()
+    ff = Trainer(
+        cfg_for("cartpole.yaml", tmp_path / "ff", *common, "env_id=ppod_ros/MemoryCueVector-v0", "model.kind=mlp")
+    ).run()
     assert gru["success_rate"] >= 0.9, gru["history"][-1]
     assert 0.3 <= ff["success_rate"] <= 0.7  # a memoryless policy can only guess
 
 
 def test_gail_reward_is_what_ppo_optimises(tmp_path):
     """The discriminator's reward replaces the env reward before GAE (the authors' code lost it)."""
-    cfg = cfg_for("test_corridor.yaml", tmp_path, "algo=gail", "ppo.num_steps=32", "num_envs=2", "total_frames=64", "log.checkpoint_every=0")
+    cfg = cfg_for(
+        "test_corridor.yaml",
+        tmp_path,
+        "algo=gail",
+        "ppo.num_steps=32",
+        "num_envs=2",
+        "total_frames=64",
+        "log.checkpoint_every=0",
+    )
     tr = Trainer(cfg)
     seen = {}
     orig = tr.learner.storage.compute_returns
@@ -112,7 +153,7 @@ def test_gail_reward_is_what_ppo_optimises(tmp_path):
     r = seen["rewards"]
     # corridor env rewards are 0 except at the goal; -log(1 - D) is strictly positive and varies
     assert np.all(r > 0) and r.std() > 0
-    assert np.isfinite(tr.gail_loss)
+    assert np.isfinite(tr.learner.reward_transform.last_loss)
 
 
 def test_bc_baseline_learns_from_the_demo(tmp_path):

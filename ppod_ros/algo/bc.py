@@ -8,10 +8,6 @@ start, exactly as the learner runs them.
 
 from __future__ import annotations
 
-import json
-import time
-from pathlib import Path
-
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -53,9 +49,11 @@ def fit_bc(learner: Learner, episodes, epochs: int, lr: float, batch_size: int, 
             obs = np.concatenate([s[0] for s in seqs])
             act = np.concatenate([s[1] for s in seqs])
             perm = torch.randperm(len(obs), generator=gen).numpy()
-            batches = [[(obs[perm[i : i + batch_size]], act[perm[i : i + batch_size]])] for i in range(0, len(obs), batch_size)]
+            batches = [
+                [(obs[perm[i : i + batch_size]], act[perm[i : i + batch_size]])] for i in range(0, len(obs), batch_size)
+            ]
         for batch in batches:
-            (obs_b, act_b), = batch
+            ((obs_b, act_b),) = batch
             T = obs_b.shape[0]
             obs_t = torch.as_tensor(obs_b).unsqueeze(1)  # (T, 1, *shape)
             act_t = torch.as_tensor(act_b, dtype=torch.float32).unsqueeze(1)
@@ -70,7 +68,9 @@ def fit_bc(learner: Learner, episodes, epochs: int, lr: float, batch_size: int, 
     return losses
 
 
-def evaluate_policy(learner: Learner, env, episodes: int, seed: int, success_threshold: float = 0.0, deterministic: bool = True) -> dict:
+def evaluate_policy(
+    learner: Learner, env, episodes: int, seed: int, success_threshold: float = 0.0, deterministic: bool = True
+) -> dict:
     model = learner.model
     rets, succ = [], []
     for i in range(episodes):
@@ -92,28 +92,3 @@ def evaluate_policy(learner: Learner, env, episodes: int, seed: int, success_thr
         rets.append(ret)
         succ.append(ret > success_threshold)
     return {"mean_return": float(np.mean(rets)), "success_rate": float(np.mean(succ)), "episodes": episodes}
-
-
-def train_bc(cfg: dict, log=print) -> dict:
-    from ppod_ros.algo.replay import ReplayStore
-    from ppod_ros.trainer import load_demos, make_env, seed_everything, set_torch_threads
-
-    seed_everything(int(cfg["seed"]))
-    store = ReplayStore({**cfg["replay"], "seed": int(cfg["seed"])})
-    n = load_demos(store, cfg, log)
-    if n == 0:
-        raise ValueError("algo bc needs demonstrations: set demo_dir")
-    env = make_env(cfg)
-    set_torch_threads(cfg, env.observation_space)
-    learner = Learner(cfg, env.observation_space, env.action_space, 1)
-    t0 = time.perf_counter()
-    b = cfg["bc"]
-    losses = fit_bc(learner, store.demos(), int(b["epochs"]), float(b["lr"]), int(b["batch_size"]), int(cfg["seed"]))
-    res = evaluate_policy(learner, env, int(b["eval_episodes"]), seed=10_000 + int(cfg["seed"]), success_threshold=float(cfg["replay"]["success_threshold"]))
-    res.update(demos=n, final_bc_loss=losses[-1] if losses else float("nan"), wall_s=time.perf_counter() - t0, frames=0)
-    run_dir = Path(cfg["run_dir"])
-    run_dir.mkdir(parents=True, exist_ok=True)
-    torch.save({"model": learner.model.state_dict()}, run_dir / "bc_model.pt")
-    (run_dir / "summary.json").write_text(json.dumps(res, indent=2))
-    log(f"BC on {n} demos: success {res['success_rate']:.2f}, return {res['mean_return']:.3f}")
-    return res

@@ -33,29 +33,21 @@ import torch.nn.functional as F
 
 from ppod_ros.algo.models import _ACTIVATIONS, _init_layer, action_space_info, to_tensor
 from ppod_ros.algo.storage import RolloutStorage
+from ppod_ros.core.config import GailConfig
 
-__all__ = ["Discriminator", "relabel_rewards", "DEFAULTS"]
-
-DEFAULTS = {
-    "hidden": [100, 100],
-    "activation": "tanh",
-    "lr": 1e-3,
-    "grad_pen": 10.0,
-    "reward_clip": 10.0,
-    "cnn_features": 256,
-}
+__all__ = ["Discriminator", "GailReward", "relabel_rewards"]
 
 
 class Discriminator(nn.Module):
     """``f(s, a)`` logits; ``D = sigmoid(f)`` is the probability that ``(s, a)`` is expert data.
 
-    cfg keys (defaults in :data:`DEFAULTS`): ``hidden``, ``activation``, ``lr`` (Adam),
-    ``grad_pen``, ``reward_clip``, ``cnn_features``.
+    Settings: :class:`ppod_ros.core.config.GailConfig` (``hidden``, ``activation``, ``lr``,
+    ``grad_pen``, ``reward_clip``, ``cnn_features``).
     """
 
-    def __init__(self, obs_shape, obs_dtype, action_space, cfg: dict | None = None):
+    def __init__(self, obs_shape, obs_dtype, action_space, cfg: GailConfig | None = None):
         super().__init__()
-        self.cfg = {**DEFAULTS, **{k: v for k, v in (cfg or {}).items() if v is not None}}
+        self.cfg = GailConfig() if cfg is None else cfg
         self.obs_shape = tuple(int(s) for s in obs_shape)
         self.obs_dtype = np.dtype(obs_dtype)
         self.discrete, self.n_outputs, self.action_dim = action_space_info(action_space)
@@ -63,28 +55,31 @@ class Discriminator(nn.Module):
         if self.is_image:
             h, w, c = self.obs_shape
             self.encoder = nn.Sequential(
-                nn.Conv2d(c, 32, 8, stride=4), nn.ReLU(),
-                nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
-                nn.Conv2d(64, 32, 3, stride=1), nn.ReLU(),
+                nn.Conv2d(c, 32, 8, stride=4),
+                nn.ReLU(),
+                nn.Conv2d(32, 64, 4, stride=2),
+                nn.ReLU(),
+                nn.Conv2d(64, 32, 3, stride=1),
+                nn.ReLU(),
                 nn.Flatten(),
             )
             with torch.no_grad():
                 flat = int(self.encoder(torch.zeros(1, c, h, w)).shape[1])
-            feat = int(self.cfg["cnn_features"])
+            feat = int(self.cfg.cnn_features)
             self.encoder.append(nn.Linear(flat, feat))
             self.encoder.append(nn.ReLU())
         else:
-            self.encoder = nn.Flatten()
+            self.encoder = nn.Sequential(nn.Flatten())
             feat = int(np.prod(self.obs_shape))
-        act = _ACTIVATIONS[self.cfg["activation"]]
+        act = _ACTIVATIONS[self.cfg.activation]
         layers: list[nn.Module] = []
         d = feat + self.n_outputs
-        for hdim in self.cfg["hidden"]:
+        for hdim in self.cfg.hidden:
             layers += [_init_layer(nn.Linear(d, int(hdim)), math.sqrt(2.0)), act()]
             d = int(hdim)
         layers.append(_init_layer(nn.Linear(d, 1), 1.0))
         self.head = nn.Sequential(*layers)
-        self.optimizer = torch.optim.Adam(self.parameters(), lr=float(self.cfg["lr"]))
+        self.optimizer = torch.optim.Adam(self.parameters(), lr=float(self.cfg.lr))
 
     # ------------------------------------------------------------------ inputs
     def _obs(self, obs) -> torch.Tensor:
@@ -129,10 +124,11 @@ class Discriminator(nn.Module):
         xe, xp = self._obs(expert_obs), self._obs(policy_obs)
         ae, ap = self._act(expert_actions, xe.shape[0]), self._act(policy_actions, xp.shape[0])
         fe, fp = self._logits_from(xe, ae), self._logits_from(xp, ap)
-        loss = (F.binary_cross_entropy_with_logits(fe, torch.ones_like(fe))
-                + F.binary_cross_entropy_with_logits(fp, torch.zeros_like(fp)))
-        if float(self.cfg["grad_pen"]) > 0:
-            loss = loss + float(self.cfg["grad_pen"]) * self._grad_penalty(xe, ae, xp, ap)
+        loss = F.binary_cross_entropy_with_logits(fe, torch.ones_like(fe)) + F.binary_cross_entropy_with_logits(
+            fp, torch.zeros_like(fp)
+        )
+        if float(self.cfg.grad_pen) > 0:
+            loss = loss + float(self.cfg.grad_pen) * self._grad_penalty(xe, ae, xp, ap)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
@@ -143,8 +139,16 @@ class Discriminator(nn.Module):
         }
         return self.last_stats["disc_loss"]
 
-    def fit(self, expert_obs, expert_actions, policy_obs, policy_actions, epochs: int = 1,
-            batch_size: int = 128, generator: torch.Generator | None = None) -> float:
+    def fit(
+        self,
+        expert_obs,
+        expert_actions,
+        policy_obs,
+        policy_actions,
+        epochs: int = 1,
+        batch_size: int = 128,
+        generator: torch.Generator | None = None,
+    ) -> float:
         """``epochs`` passes over the policy data in batches, each paired with a random expert batch.
 
         Returns the mean loss. Observations may be numpy or torch arrays of ``(B, *obs_shape)``.
@@ -156,7 +160,7 @@ class Discriminator(nn.Module):
         for _ in range(int(epochs)):
             perm = torch.randperm(n_pol, generator=generator)
             for i in range(0, n_pol, batch_size):
-                idx = perm[i:i + batch_size]
+                idx = perm[i : i + batch_size]
                 eidx = torch.randint(n_exp, (idx.shape[0],), generator=generator)
                 losses.append(self.update(exp_o[eidx], exp_a[eidx], pol_o[idx], pol_a[idx]))
         return float(np.mean(losses)) if losses else float("nan")
@@ -168,13 +172,14 @@ class Discriminator(nn.Module):
         self.eval()
         obs, actions = to_tensor(obs), to_tensor(actions)
         n = obs.shape[0]
-        out = [F.softplus(self.logits(obs[i:i + chunk], actions[i:i + chunk])) for i in range(0, n, chunk)]
+        out = [F.softplus(self.logits(obs[i : i + chunk], actions[i : i + chunk])) for i in range(0, n, chunk)]
         r = torch.cat(out) if out else torch.zeros(0)
-        return r.clamp(0.0, float(self.cfg["reward_clip"]))
+        return r.clamp(0.0, float(self.cfg.reward_clip))
 
 
-def relabel_rewards(storage: RolloutStorage, disc: Discriminator, env_reward_coef: float = 0.0,
-                    chunk: int = 4096) -> np.ndarray:
+def relabel_rewards(
+    storage: RolloutStorage, disc: Discriminator, env_reward_coef: float = 0.0, chunk: int = 4096
+) -> np.ndarray:
     """Replace ``storage.rewards`` by the discriminator reward (call before ``compute_returns``).
 
     ``r_t <- r_D(s_t, a_t) + env_reward_coef * r_t`` for every stored row (``env_reward_coef``
@@ -189,3 +194,35 @@ def relabel_rewards(storage: RolloutStorage, disc: Discriminator, env_reward_coe
     storage.rewards[:] = r
     storage.returns_computed = False
     return storage.rewards
+
+
+class GailReward:
+    """The learner's reward transform for GAIL: before returns are computed, fit the discriminator
+    on the expert pairs vs. this rollout's ``(s, a)``, then let its reward ``-log(1 - D(s, a))``
+    replace the env reward in the rollout (the authors' code never let it reach the rollouts)."""
+
+    def __init__(self, disc: Discriminator, expert_obs: np.ndarray, expert_actions: np.ndarray, cfg: GailConfig):
+        self.disc = disc
+        self.expert_obs, self.expert_actions = expert_obs, expert_actions
+        self.cfg = cfg
+        self.last_loss = float("nan")
+
+    def __call__(self, storage: RolloutStorage) -> None:
+        T, N = storage.num_steps, storage.num_envs
+        pol_obs = storage.obs.reshape(T * N, *storage.obs_shape)
+        pol_act = storage.actions.reshape(T * N, storage.action_dim)
+        self.last_loss = self.disc.fit(
+            self.expert_obs,
+            self.expert_actions,
+            pol_obs,
+            pol_act,
+            epochs=self.cfg.epochs,
+            batch_size=self.cfg.batch_size,
+        )
+        relabel_rewards(storage, self.disc)
+
+    def state_dict(self) -> dict:
+        return self.disc.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.disc.load_state_dict(state)

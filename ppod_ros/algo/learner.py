@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -28,8 +29,9 @@ import torch
 
 from ppod_ros.algo.models import build_model
 from ppod_ros.algo.ppo import PPO
-from ppod_ros.core.protocol import ActionMsg, StepMsg
 from ppod_ros.algo.storage import RolloutStorage
+from ppod_ros.core.config import ModelConfig, PPOConfig
+from ppod_ros.core.protocol import ActionMsg, StepMsg
 
 
 @dataclass
@@ -46,7 +48,7 @@ class FrameStacker:
 
     def __init__(self, k: int):
         self.k = k
-        self.frames: deque | None = None
+        self.frames: deque = deque(maxlen=k)
 
     def reset(self, obs: np.ndarray) -> np.ndarray:
         self.frames = deque([obs] * self.k, maxlen=self.k)
@@ -67,24 +69,40 @@ def stacked_space(obs_space: gym.spaces.Box, k: int) -> tuple[tuple[int, ...], n
 
 
 class Learner:
-    def __init__(self, cfg: dict, obs_space, action_space, num_slots: int, logger=None):
-        self.cfg = cfg
+    """Batched inference, rollout storage and the update, for ``num_slots`` env slots.
+
+    Built by :meth:`ppod_ros.experiment.Experiment.learner` from the ``model`` and ``ppo`` groups.
+    ``reward_transform`` (GAIL) relabels a full rollout before returns are computed;
+    ``on_update(learner)`` runs after every update (logging, checkpoints).
+    """
+
+    def __init__(
+        self,
+        obs_space,
+        action_space,
+        num_slots: int,
+        *,
+        model: ModelConfig,
+        ppo: PPOConfig,
+        total_frames: int,
+        bc_on_replays: bool = False,
+        reward_transform=None,
+        logger=None,
+    ):
         self.num_slots = num_slots
         self.action_space = action_space
-        self.k = int(cfg["model"].get("frame_stack", 1))
+        self.k = int(model.frame_stack)
         self.obs_shape, self.obs_dtype = stacked_space(obs_space, self.k)
-        self.model = build_model(self.obs_shape, self.obs_dtype, action_space, cfg["model"])
-        ppo_cfg = dict(cfg["ppo"])
-        ppo_cfg["algo"] = "ppo_bc" if cfg["algo"] == "ppo_bc" else "ppo"
-        self.ppo = PPO(self.model, ppo_cfg)
+        self.model = build_model(self.obs_shape, self.obs_dtype, action_space, model)
+        self.ppo = PPO(self.model, ppo, bc_on_replays=bc_on_replays)
         self.discrete = isinstance(action_space, gym.spaces.Discrete)
         self.action_dim = 1 if self.discrete else int(np.prod(action_space.shape))
-        self.num_steps = int(cfg["ppo"]["num_steps"])
+        self.num_steps = int(ppo.num_steps)
         self.storage = RolloutStorage(
             self.num_steps, num_slots, self.obs_shape, self.obs_dtype, self.action_dim, self.model.hidden_size
         )
-        self.gamma = float(cfg["ppo"]["gamma"])
-        self.lam = float(cfg["ppo"]["gae_lambda"])
+        self.gamma = float(ppo.gamma)
+        self.lam = float(ppo.gae_lambda)
         self.stackers = [FrameStacker(self.k) for _ in range(num_slots)]
         self.hidden = self.model.initial_state(num_slots)
         self.pending: list[_Pending | None] = [None] * num_slots
@@ -92,15 +110,15 @@ class Learner:
         self.last_values = np.zeros(num_slots, dtype=np.float32)
         self.frames = 0  # transitions trained on (live and replayed alike)
         self.updates = 0
-        self.total_frames = int(cfg["total_frames"])
+        self.total_frames = int(total_frames)
         self.last_update_stats: dict = {}
         self.logger = logger
         self.rejected: dict[str, int] = {}
         self._t0 = time.perf_counter()
         self._fps_mark = (time.perf_counter(), 0)
         self.fps = 0.0
-        self.reward_transform = None  # GAIL relabels rewards before returns are computed
-        self.on_update = None  # callback(learner) after every update (logging, checkpoints)
+        self.reward_transform = reward_transform
+        self.on_update: Callable[[Learner], None] | None = None
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -143,7 +161,9 @@ class Learner:
                 p = self.pending[slot]
                 if p is None or p.key != (msg.episode, msg.t - 1):
                     expect = None if p is None else (p.key[0], p.key[1] + 1)
-                    self._reject("step", f"slot {slot}: step {msg.key} does not follow the pending step (expected {expect})")
+                    self._reject(
+                        "step", f"slot {slot}: step {msg.key} does not follow the pending step (expected {expect})"
+                    )
                     continue
                 stacked = self.stackers[slot].push(obs)
                 start = False
@@ -165,7 +185,8 @@ class Learner:
         ins = [i for i, (_, msg, _, _) in enumerate(ready) if msg.t > 0]
         if ins:
             env_ids = np.array([slots[i] for i in ins])
-            prev = [self.pending[slots[i]] for i in ins]
+            prev = [p for p in (self.pending[slots[i]] for i in ins) if p is not None]
+            assert len(prev) == len(ins), "a step with t > 0 always follows a pending one (checked above)"
             msgs_i = [ready[i][1] for i in ins]
             self.storage.insert(
                 env_ids,
@@ -192,7 +213,9 @@ class Learner:
                 self.held[slot] = (msg, stacked, start)
                 self.pending[slot] = None
                 continue
-            out[slot] = self._answer(slot, msg, stacked, start, hidden_b[i], action[i], logp[i], values[i], new_hidden[i])
+            out[slot] = self._answer(
+                slot, msg, stacked, start, hidden_b[i], action[i], logp[i], values[i], new_hidden[i]
+            )
 
         if len(self.held) == self.num_slots:
             out.update(self._update_and_release())
@@ -227,7 +250,9 @@ class Learner:
         starts_b = np.array([held[s][2] for s in slots], dtype=np.float32)
         hidden_b = self.hidden[slots]
         with torch.no_grad():
-            action, logp, value, new_hidden = self.model.act(torch.as_tensor(obs_b), hidden_b, torch.as_tensor(starts_b))
+            action, logp, value, new_hidden = self.model.act(
+                torch.as_tensor(obs_b), hidden_b, torch.as_tensor(starts_b)
+            )
         values = value.numpy().astype(np.float64)
         out = {}
         for i, s in enumerate(slots):
@@ -256,7 +281,7 @@ class Learner:
             "updates": self.updates,
             "hidden": self.hidden.clone(),
             "pending": list(self.pending),
-            "stackers": [None if s.frames is None else list(s.frames) for s in self.stackers],
+            "stackers": [list(s.frames) for s in self.stackers],
             "held": dict(self.held),
             "last_values": self.last_values.copy(),
         }
@@ -269,7 +294,7 @@ class Learner:
         self.hidden = state["hidden"].clone()
         self.pending = list(state["pending"])
         for s, frames in zip(self.stackers, state["stackers"]):
-            s.frames = None if frames is None else deque(frames, maxlen=self.k)
+            s.frames = deque(frames or [], maxlen=self.k)
         self.held = dict(state["held"])
         self.last_values = state["last_values"].copy()
         self._fps_mark = (time.perf_counter(), self.frames)

@@ -40,6 +40,7 @@ Distributions
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -47,6 +48,8 @@ import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+from ppod_ros.core.config import ModelConfig
 
 __all__ = [
     "ActorCritic",
@@ -88,7 +91,7 @@ def action_space_info(action_space) -> tuple[bool, int, int]:
     return False, int(shape[0]), int(shape[0])
 
 
-def _init_layer(layer: nn.Module, gain: float) -> nn.Module:
+def _init_layer(layer: Any, gain: float) -> Any:
     nn.init.orthogonal_(layer.weight, gain=gain)
     if layer.bias is not None:
         nn.init.zeros_(layer.bias)
@@ -116,15 +119,18 @@ class ActorCritic(nn.Module):
     """
 
     is_recurrent: bool = False
+    kind: str = ""
+    policy_head: nn.Module
+    value_head: nn.Module
 
-    def __init__(self, obs_shape, obs_dtype, action_space, cfg: dict):
+    def __init__(self, obs_shape, obs_dtype, action_space, cfg: ModelConfig):
         super().__init__()
         self.obs_shape = tuple(int(s) for s in obs_shape)
         self.obs_dtype = np.dtype(obs_dtype)
         self.discrete, self.n_outputs, self.action_dim = action_space_info(action_space)
-        self.cfg = dict(cfg)
+        self.cfg = cfg
         if not self.discrete:
-            self.log_std = nn.Parameter(torch.full((self.n_outputs,), float(cfg.get("log_std_init", 0.0))))
+            self.log_std = nn.Parameter(torch.full((self.n_outputs,), float(cfg.log_std_init)))
 
     # ------------------------------------------------------------------ interface
     @property
@@ -236,11 +242,11 @@ class MlpActorCritic(ActorCritic):
 
     is_recurrent = False
 
-    def __init__(self, obs_shape, obs_dtype, action_space, cfg: dict):
+    def __init__(self, obs_shape, obs_dtype, action_space, cfg: ModelConfig):
         super().__init__(obs_shape, obs_dtype, action_space, cfg)
         in_dim = int(np.prod(self.obs_shape))
-        hidden = list(cfg.get("hidden", [64, 64]))
-        activation = cfg.get("activation", "tanh")
+        hidden = list(cfg.hidden)
+        activation = cfg.activation
         self.policy_net, d_pi = _mlp(in_dim, hidden, activation)
         self.value_net, d_v = _mlp(in_dim, hidden, activation)
         self.policy_head = _init_layer(nn.Linear(d_pi, self.n_outputs), 0.01)
@@ -261,16 +267,19 @@ class CnnGruActorCritic(ActorCritic):
 
     is_recurrent = True
 
-    def __init__(self, obs_shape, obs_dtype, action_space, cfg: dict):
+    def __init__(self, obs_shape, obs_dtype, action_space, cfg: ModelConfig):
         super().__init__(obs_shape, obs_dtype, action_space, cfg)
         if len(self.obs_shape) != 3:
             raise ValueError(f"cnn_gru needs (H, W, C) image observations, got shape {self.obs_shape}")
         h, w, c = self.obs_shape
         relu_gain = nn.init.calculate_gain("relu")
         self.cnn = nn.Sequential(
-            _init_layer(nn.Conv2d(c, 32, 8, stride=4), relu_gain), nn.ReLU(),
-            _init_layer(nn.Conv2d(32, 64, 4, stride=2), relu_gain), nn.ReLU(),
-            _init_layer(nn.Conv2d(64, 64, 3, stride=1), relu_gain), nn.ReLU(),
+            _init_layer(nn.Conv2d(c, 32, 8, stride=4), relu_gain),
+            nn.ReLU(),
+            _init_layer(nn.Conv2d(32, 64, 4, stride=2), relu_gain),
+            nn.ReLU(),
+            _init_layer(nn.Conv2d(64, 64, 3, stride=1), relu_gain),
+            nn.ReLU(),
             nn.Flatten(),
         )
         try:
@@ -278,9 +287,9 @@ class CnnGruActorCritic(ActorCritic):
                 flat = int(self.cnn(torch.zeros(1, c, h, w)).shape[1])
         except RuntimeError as e:
             raise ValueError(f"image {h}x{w} too small for the Nature CNN (need at least 36x36): {e}") from None
-        feat = int(cfg.get("cnn_features", 512))
+        feat = int(cfg.cnn_features)
         self.fc = nn.Sequential(_init_layer(nn.Linear(flat, feat), relu_gain), nn.ReLU())
-        self._hidden = int(cfg.get("gru_hidden", 256))
+        self._hidden = int(cfg.gru_hidden)
         self.gru = nn.GRU(feat, self._hidden)
         for name, p in self.gru.named_parameters():
             if "bias" in name:
@@ -323,18 +332,16 @@ class CnnGruActorCritic(ActorCritic):
         return out, out
 
 
-def build_model(obs_shape, obs_dtype, action_space, cfg: dict | None = None) -> ActorCritic:
+def build_model(obs_shape, obs_dtype, action_space, cfg: ModelConfig | None = None) -> ActorCritic:
     """Build the actor-critic for an observation shape/dtype and a gymnasium action space.
 
     ``obs_shape`` is the shape the model is fed (frame stack included): ``(H, W, 3k)`` uint8 or
-    ``(D*k,)`` float32. ``cfg`` keys (all optional): ``kind`` (``'mlp'`` | ``'cnn_gru'``; default
-    ``'cnn_gru'`` for uint8 images, ``'mlp'`` otherwise), ``hidden`` ([64, 64]), ``activation``
-    ('tanh'), ``gru_hidden`` (256), ``log_std_init`` (0.0), ``cnn_features`` (512).
+    ``(D*k,)`` float32. ``cfg.kind`` empty: ``'cnn_gru'`` for uint8 images, ``'mlp'`` otherwise.
     """
-    cfg = dict(cfg or {})
+    cfg = ModelConfig() if cfg is None else cfg
     obs_shape = tuple(int(s) for s in obs_shape)
     is_image = np.dtype(obs_dtype) == np.uint8 and len(obs_shape) == 3
-    kind = cfg.get("kind") or ("cnn_gru" if is_image else "mlp")
+    kind = cfg.kind or ("cnn_gru" if is_image else "mlp")
     if kind == "mlp":
         model: ActorCritic = MlpActorCritic(obs_shape, obs_dtype, action_space, cfg)
     elif kind == "cnn_gru":
@@ -355,5 +362,5 @@ def describe(model: ActorCritic) -> dict[str, Any]:
         "n_outputs": model.n_outputs,
         "hidden_size": model.hidden_size,
         "parameters": sum(p.numel() for p in model.parameters()),
-        "cfg": model.cfg,
+        "cfg": dataclasses.asdict(model.cfg),
     }

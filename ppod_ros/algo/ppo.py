@@ -42,29 +42,14 @@ import torch
 import torch.nn.functional as F
 
 from ppod_ros.algo.storage import RolloutStorage
+from ppod_ros.core.config import PPOConfig
 
-__all__ = ["PPO", "ppo_losses", "bc_losses", "DEFAULTS"]
-
-DEFAULTS = {
-    "lr": 3e-4,
-    "adam_eps": 1e-5,
-    "clip": 0.2,
-    "epochs": 4,
-    "num_minibatches": 4,
-    "value_coef": 0.5,
-    "entropy_coef": 0.01,
-    "max_grad_norm": 0.5,
-    "norm_adv": True,
-    "bc_coef": 1.0,
-    "algo": "ppo",
-    "seed": None,
-}
-
-ALGOS = ("ppo", "ppo_bc")
+__all__ = ["PPO", "ppo_losses", "bc_losses"]
 
 
-def bc_losses(actions: torch.Tensor, logits: torch.Tensor | None = None, mean: torch.Tensor | None = None
-              ) -> torch.Tensor:
+def bc_losses(
+    actions: torch.Tensor, logits: torch.Tensor | None = None, mean: torch.Tensor | None = None
+) -> torch.Tensor:
     """Per-step behaviour-cloning loss, shape ``actions.shape[:-1]``.
 
     Discrete: ``F.cross_entropy`` on the *logits* against the action index (``actions[..., 0]``).
@@ -79,9 +64,20 @@ def bc_losses(actions: torch.Tensor, logits: torch.Tensor | None = None, mean: t
     return (mean - actions).pow(2).mean(-1)
 
 
-def ppo_losses(new_logp, old_logp, adv, values, returns, entropy, clip: float, value_coef: float = 0.5,
-               entropy_coef: float = 0.0, bc_mask=None, bc_loss=None, bc_coef: float = 1.0
-               ) -> dict[str, torch.Tensor]:
+def ppo_losses(
+    new_logp,
+    old_logp,
+    adv,
+    values,
+    returns,
+    entropy,
+    clip: float,
+    value_coef: float = 0.5,
+    entropy_coef: float = 0.0,
+    bc_mask=None,
+    bc_loss=None,
+    bc_coef: float = 1.0,
+) -> dict[str, torch.Tensor]:
     """The PPO (+BC) loss terms for one minibatch (all inputs of the same shape; see module docstring).
 
     ``bc_mask`` (bool, optional) marks steps that take ``bc_coef * bc_loss`` instead of the clipped
@@ -130,26 +126,19 @@ def explained_variance(pred: np.ndarray, target: np.ndarray) -> float:
 
 
 class PPO:
-    """Clipped-surrogate PPO on a :class:`RolloutStorage`; ``algo='ppo_bc'`` for the PPO+BC baseline.
+    """Clipped-surrogate PPO on a :class:`RolloutStorage`.
 
-    cfg keys (defaults in :data:`DEFAULTS`): ``lr``, ``adam_eps``, ``clip``, ``epochs``,
-    ``num_minibatches``, ``value_coef``, ``entropy_coef``, ``max_grad_norm``, ``norm_adv``,
-    ``bc_coef``, ``algo``, ``seed`` (minibatch shuffling; ``None`` = torch's global RNG).
-    Keys that are ``None`` take their default.
+    ``bc_on_replays`` makes it the PPO+BC baseline: steps with behaviour log-prob 0 (replayed
+    demonstrations) update with the behaviour-cloning loss instead of the surrogate. ``seed``
+    seeds minibatch shuffling (``None``: torch's global RNG).
     """
 
-    def __init__(self, model, cfg: dict | None = None):
-        # Other keys (gamma, gae_lambda, num_steps, ... of the same ``ppo.*`` config group) are
-        # carried along and ignored here.
-        self.cfg = {**DEFAULTS, **{k: v for k, v in (cfg or {}).items() if v is not None}}
-        if self.cfg["algo"] not in ALGOS:
-            raise ValueError(f"PPO algo must be one of {ALGOS}, got {self.cfg['algo']!r}")
+    def __init__(self, model, cfg: PPOConfig | None = None, *, bc_on_replays: bool = False, seed: int | None = None):
+        self.cfg = PPOConfig() if cfg is None else cfg
+        self.bc_on_replays = bool(bc_on_replays)
         self.model = model
-        self.optimizer = torch.optim.Adam(model.parameters(), lr=float(self.cfg["lr"]),
-                                          eps=float(self.cfg["adam_eps"]))
-        self.generator = None
-        if self.cfg["seed"] is not None:
-            self.generator = torch.Generator().manual_seed(int(self.cfg["seed"]))
+        self.optimizer = torch.optim.Adam(model.parameters(), lr=float(self.cfg.lr), eps=float(self.cfg.adam_eps))
+        self.generator = None if seed is None else torch.Generator().manual_seed(int(seed))
 
     def set_lr(self, lr: float) -> None:
         for g in self.optimizer.param_groups:
@@ -160,13 +149,23 @@ class PPO:
         c = self.cfg
         out = self.model.evaluate(mb["obs"], mb["hidden0"], mb["starts"], mb["actions"])
         bc_mask = bc = None
-        if c["algo"] == "ppo_bc":
+        if self.bc_on_replays:
             bc_mask = mb["logps"] == 0.0
             bc = bc_losses(mb["actions"], logits=out.get("logits"), mean=out.get("mean"))
-        return ppo_losses(out["logp"], mb["logps"], mb["advantages"], out["value"], mb["returns"],
-                          out["entropy"], clip=float(c["clip"]), value_coef=float(c["value_coef"]),
-                          entropy_coef=float(c["entropy_coef"]), bc_mask=bc_mask, bc_loss=bc,
-                          bc_coef=float(c["bc_coef"]))
+        return ppo_losses(
+            out["logp"],
+            mb["logps"],
+            mb["advantages"],
+            out["value"],
+            mb["returns"],
+            out["entropy"],
+            clip=c.clip,
+            value_coef=c.value_coef,
+            entropy_coef=c.entropy_coef,
+            bc_mask=bc_mask,
+            bc_loss=bc,
+            bc_coef=c.bc_coef,
+        )
 
     def update(self, storage: RolloutStorage) -> dict[str, float]:
         """``epochs`` passes of minibatch SGD over a full storage with returns computed."""
@@ -174,13 +173,17 @@ class PPO:
         self.model.train()
         sums: dict[str, float] = defaultdict(float)
         n = 0
-        for _ in range(int(c["epochs"])):
-            for mb in storage.minibatches(int(c["num_minibatches"]), recurrent=self.model.is_recurrent,
-                                          normalize_advantages=bool(c["norm_adv"]), generator=self.generator):
+        for _ in range(c.epochs):
+            for mb in storage.minibatches(
+                c.num_minibatches,
+                recurrent=self.model.is_recurrent,
+                normalize_advantages=c.norm_adv,
+                generator=self.generator,
+            ):
                 terms = self.minibatch_loss(mb)
                 self.optimizer.zero_grad(set_to_none=True)
                 terms["loss"].backward()
-                grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), float(c["max_grad_norm"]))
+                grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), c.max_grad_norm)
                 self.optimizer.step()
                 for k in ("loss", "policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction", "bc_loss"):
                     sums[k] += float(terms[k].detach())

@@ -58,7 +58,7 @@ evicting them at once. A success always finds room (if protected demonstrations 
 the newest success is kept beyond the bound).
 
 Persistence. :meth:`ReplayStore.save` writes every episode as one MCAP bag
-(:func:`ppod_ros.core.episode.write_episode`) under ``episodes/`` and an ``index.json`` with the schedule,
+(:func:`ppod_ros.io.bags.write_episode`) under ``episodes/`` and an ``index.json`` with the schedule,
 the RNG state, the order of both buffers and which entries are demonstrations. Incremental: a bag is
 written once per (entry, value revision); atomic: bags are written to temporary names and renamed,
 the index is replaced atomically, and only then are bags no longer referenced deleted, so a crash at
@@ -70,40 +70,33 @@ Not thread-safe: call from one thread (the replay node's single-threaded executo
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import json
 import logging
 import math
 import os
 import shutil
+import threading
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from ppod_ros.core.episode import Episode, EpisodeFileError, read_episode, write_episode
+from ppod_ros.core.config import ReplayConfig
+from ppod_ros.core.episode import Episode
 from ppod_ros.core.protocol import EPISODE_UID_MAX
+from ppod_ros.io.bags import EpisodeFileError, read_episode, write_episode
 
 log = logging.getLogger(__name__)
 
 PRIORITY_EPS = 1e-6
 INDEX_NAME = "index.json"
 EPISODE_DIR = "episodes"
-INDEX_FORMAT = "ppod_ros.algo.replay"
+INDEX_FORMAT = "ppod_ros.replay"  # the on-disk format name (kept when the module moved)
 INDEX_VERSION = 1
 
-DEFAULTS = {
-    "rho": 0.0,
-    "phi": 0.0,
-    "dv_capacity": 50,  # |D_V|_0
-    "dr_capacity": 51,  # |D_R|_0 (= |D|)
-    "alpha": 10.0,
-    "priority_shift": "nonneg",  # 'nonneg' (shift only negatives) | 'min' (subtract the minimum)
-    "protect_demos": True,
-    "success_threshold": 0.0,
-    "refresh_values": True,
-    "seed": None,
-}
 SOURCES = ("live", "dr", "dv")
 
 
@@ -124,8 +117,7 @@ def episode_priority(values) -> float:
 PRIORITY_SHIFTS = ("nonneg", "min")
 
 
-def sampling_probabilities(priorities, alpha: float, eps: float = PRIORITY_EPS,
-                           shift: str = "nonneg") -> np.ndarray:
+def sampling_probabilities(priorities, alpha: float, eps: float = PRIORITY_EPS, shift: str = "nonneg") -> np.ndarray:
     """P(i) = q_i^alpha / sum_k q_k^alpha with q_i = p_i - m + eps (``-inf`` entries: q = eps);
     m = min(0, min_k p_k) for ``shift='nonneg'``, m = min_k p_k for ``shift='min'``."""
     if shift not in PRIORITY_SHIFTS:
@@ -226,8 +218,20 @@ class Schedule:
         return s
 
     def state_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("rho0", "phi0", "dv_capacity0", "dr_capacity0", "rho", "phi",
-                                              "dv_capacity", "dr_capacity", "n_successes")}
+        return {
+            k: getattr(self, k)
+            for k in (
+                "rho0",
+                "phi0",
+                "dv_capacity0",
+                "dr_capacity0",
+                "rho",
+                "phi",
+                "dv_capacity",
+                "dr_capacity",
+                "n_successes",
+            )
+        }
 
     @classmethod
     def from_state(cls, state: dict) -> Schedule:
@@ -258,40 +262,51 @@ class _Entry:
 class ReplayStore:
     """D_R, D_V and the schedule; one central copy (the replay node's). See the module docstring.
 
-    ``cfg`` keys (missing ones take :data:`DEFAULTS`; unknown ones are ignored): ``rho``, ``phi``,
-    ``dv_capacity`` (|D_V|_0), ``dr_capacity`` (|D_R|_0), ``alpha``, ``priority_shift``, ``protect_demos``,
-    ``success_threshold``, ``refresh_values``, ``seed`` (of :attr:`rng`, the store's default RNG).
+    Settings: :class:`ppod_ros.core.config.ReplayConfig`; ``seed`` seeds :attr:`rng`, the store's
+    default RNG.
 
     Entries are addressed by stable integer ids (``index`` in the API): an id stays valid until its
     entry is evicted and is never reused, so a refresh that arrives after the entry was replaced is
     recognised and dropped.
     """
 
-    def __init__(self, cfg: dict | None = None, **overrides):
-        c = dict(DEFAULTS)
-        c.update({k: v for k, v in (cfg or {}).items() if k in DEFAULTS})
-        c.update({k: v for k, v in overrides.items() if k in DEFAULTS})
+    def __init__(self, cfg: ReplayConfig | None = None, seed: int | None = None):
+        c = ReplayConfig() if cfg is None else cfg
         self.cfg = c
-        self.alpha = float(c["alpha"])
-        self.priority_shift = str(c["priority_shift"])
+        self.seed = seed
+        self.alpha = float(c.alpha)
+        self.priority_shift = str(c.priority_shift)
         if self.priority_shift not in PRIORITY_SHIFTS:
             raise ValueError(f"priority_shift must be one of {PRIORITY_SHIFTS} (got {self.priority_shift!r})")
-        self.protect_demos = bool(c["protect_demos"])
-        self.success_threshold = float(c["success_threshold"])
-        self.refresh_enabled = bool(c["refresh_values"])
-        self.dr_max = int(c["dr_capacity"])
-        dv0 = int(c["dv_capacity"])
+        self.protect_demos = bool(c.protect_demos)
+        self.success_threshold = float(c.success_threshold)
+        self.refresh_enabled = bool(c.refresh_values)
+        self.dr_max = int(c.dr_capacity)
+        dv0 = int(c.dv_capacity)
         if self.dr_max < 1:
             raise ValueError(f"dr_capacity must be >= 1 (got {self.dr_max})")
-        self.schedule = Schedule(c["rho"], c["phi"], dv0, max(0, self.dr_max - dv0))
-        self.rng = np.random.default_rng(c["seed"])
+        self.schedule = Schedule(c.rho, c.phi, dv0, max(0, self.dr_max - dv0))
+        self.rng = np.random.default_rng(seed)
         self._dr: list[_Entry] = []  # FIFO order, oldest first
         self._dv: list[_Entry] = []  # admission order
         self._by_id: dict[int, _Entry] = {}
         self._next_id = 1
         self._dv_probs: np.ndarray | None = None
-        self.counters = {k: 0 for k in ("live_episodes", "dr_added", "dr_evicted", "dv_added", "dv_replaced",
-                                        "dv_rejected", "dv_ignored", "dv_evicted", "refreshed", "refresh_dropped")}
+        self.counters = {
+            k: 0
+            for k in (
+                "live_episodes",
+                "dr_added",
+                "dr_evicted",
+                "dv_added",
+                "dv_replaced",
+                "dv_rejected",
+                "dv_ignored",
+                "dv_evicted",
+                "refreshed",
+                "refresh_dropped",
+            )
+        }
         self.extra: dict = {}  # caller state saved with the store (e.g. a scheduler's)
         self.load_problems: list[str] = []
 
@@ -423,12 +438,14 @@ class ReplayStore:
 
     def _enforce_dr(self, newest: _Entry | None) -> None:
         while len(self._dr) > self.dr_max:
-            victim = next((e for e in self._dr
-                           if e is not newest and not (e.demo and self.protect_demos)), None)
+            victim = next((e for e in self._dr if e is not newest and not (e.demo and self.protect_demos)), None)
             if victim is None:
                 if newest is not None:
-                    log.warning("D_R: %d protected demonstrations fill the capacity %d; keeping the newest "
-                                "success beyond it", sum(e.demo for e in self._dr), self.dr_max)
+                    log.warning(
+                        "D_R: %d protected demonstrations fill the capacity %d; keeping the newest success beyond it",
+                        sum(e.demo for e in self._dr),
+                        self.dr_max,
+                    )
                 break
             self._drop(victim)
             self.counters["dr_evicted"] += 1
@@ -485,8 +502,7 @@ class ReplayStore:
         (False: the entry was evicted meanwhile, is not in D_V, or refreshing is disabled).
         """
         e = self._by_id.get(int(index)) if index is not None else None
-        if (not self.refresh_enabled or e is None or e.kind != "dv"
-                or (episode is not None and e.ep is not episode)):
+        if not self.refresh_enabled or e is None or e.kind != "dv" or (episode is not None and e.ep is not episode):
             self.counters["refresh_dropped"] += 1
             return False
         v = np.asarray(values, dtype=np.float64).reshape(-1)
@@ -495,7 +511,7 @@ class ReplayStore:
             raise ValueError(f"{v.size} values for an episode of {stored.size} states")
         fresh = ~np.isnan(v)
         if fresh.any():
-            stored[:v.size][fresh] = v[fresh]
+            stored[: v.size][fresh] = v[fresh]
             e.priority = episode_priority(stored)
             e.rev += 1
             self._dv_probs = None
@@ -529,6 +545,28 @@ class ReplayStore:
             return int(uid)
         return (e.id - 1) % EPISODE_UID_MAX + 1
 
+    def snapshot(self) -> ReplayStore:
+        """A copy that :meth:`save` can write from another thread while this store keeps changing:
+        entry lists, schedule, counters and RNG are copied; episodes are shared (they do not change
+        after they enter the store) except the values and meta of D_V entries, which a refresh
+        updates in place."""
+        snap = copy.copy(self)
+
+        def entry(e: _Entry) -> _Entry:
+            e2 = replace(e)
+            if e.kind == "dv":
+                e2.ep = replace(e.ep, values=e.ep.values.copy(), meta=dict(e.ep.meta))
+            return e2
+
+        snap._dr = [entry(e) for e in self._dr]
+        snap._dv = [entry(e) for e in self._dv]
+        snap._by_id = {e.id: e for e in snap._dr + snap._dv}
+        snap.schedule = copy.deepcopy(self.schedule)
+        snap.counters = dict(self.counters)
+        snap.extra = copy.deepcopy(self.extra)
+        snap.rng = copy.deepcopy(self.rng)
+        return snap
+
     def save(self, directory, extra: dict | None = None) -> Path:
         """Persist the store under ``directory`` (incremental, atomic); returns the index path."""
         d = Path(directory)
@@ -546,14 +584,21 @@ class ReplayStore:
             "format": INDEX_FORMAT,
             "version": INDEX_VERSION,
             "saved_at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-            "cfg": self.cfg,
+            "cfg": {**dataclasses.asdict(self.cfg), "seed": self.seed},
             "schedule": self.schedule.state_dict(),
             "rng": self.rng.bit_generator.state,
             "next_id": self._next_id,
             "counters": self.counters,
             "dr": [{"id": e.id, "rev": e.rev, "demo": e.demo, "bag": f"{EPISODE_DIR}/{e.bag_name}"} for e in self._dr],
-            "dv": [{"id": e.id, "rev": e.rev, "bag": f"{EPISODE_DIR}/{e.bag_name}",
-                    "priority": e.priority if math.isfinite(e.priority) else None} for e in self._dv],
+            "dv": [
+                {
+                    "id": e.id,
+                    "rev": e.rev,
+                    "bag": f"{EPISODE_DIR}/{e.bag_name}",
+                    "priority": e.priority if math.isfinite(e.priority) else None,
+                }
+                for e in self._dv
+            ],
             "extra": self.extra,
         }
         path = d / INDEX_NAME
@@ -565,18 +610,23 @@ class ReplayStore:
         os.replace(tmp, path)
         _fsync_dir(d)
         keep = {e.bag_name for e in self._dr + self._dv}
-        for f in epdir.iterdir():
-            if f.name in keep:
+        for bag in epdir.iterdir():
+            if bag.name in keep:
                 continue
-            if f.name.startswith(".") and ".tmp-" in f.name:  # an interrupted write
-                shutil.rmtree(f, ignore_errors=True) if f.is_dir() else f.unlink(missing_ok=True)
-            elif f.suffix == ".mcap" and f.name.startswith("ep"):
-                f.unlink(missing_ok=True)
+            if bag.name.startswith(".") and ".tmp-" in bag.name:  # an interrupted write
+                if bag.is_dir():
+                    shutil.rmtree(bag, ignore_errors=True)
+                else:
+                    bag.unlink(missing_ok=True)
+            elif bag.suffix == ".mcap" and bag.name.startswith("ep"):
+                bag.unlink(missing_ok=True)
         log.debug("replay store saved to %s (%d new bags)", d, written)
         return path
 
     @classmethod
-    def load(cls, directory, cfg: dict | None = None, *, strict: bool = False) -> ReplayStore:
+    def load(
+        cls, directory, cfg: ReplayConfig | None = None, seed: int | None = None, *, strict: bool = False
+    ) -> ReplayStore:
         """Restore a store saved with :meth:`save`.
 
         The schedule, RNG state, buffer order, ids and demo flags come from the directory; the
@@ -596,14 +646,20 @@ class ReplayStore:
                 raise ValueError(f"index version {index['version']} is newer than this code ({INDEX_VERSION})")
         except (ValueError, TypeError) as exc:
             raise ReplayStoreError(f"{path}: unreadable replay index ({exc})") from None
-        merged = dict(index.get("cfg") or {})
-        merged.update({k: v for k, v in (cfg or {}).items() if k in DEFAULTS})
+        saved = dict(index.get("cfg") or {})
+        known = {f.name for f in dataclasses.fields(ReplayConfig)}
+        if cfg is None:
+            cfg = ReplayConfig(**{k: v for k, v in saved.items() if k in known})
         for k in ("rho", "phi", "dv_capacity", "dr_capacity"):
-            saved = (index.get("cfg") or {}).get(k)
-            if cfg and k in cfg and saved is not None and cfg[k] != saved:
-                log.warning("replay store %s: cfg %s = %r differs from the saved %r; the saved schedule is kept",
-                            d, k, cfg[k], saved)
-        store = cls(merged)
+            if k in saved and getattr(cfg, k) != saved[k]:
+                log.warning(
+                    "replay store %s: cfg %s = %r differs from the saved %r; the saved schedule is kept",
+                    d,
+                    k,
+                    getattr(cfg, k),
+                    saved[k],
+                )
+        store = cls(cfg, seed=saved.get("seed") if seed is None else seed)
         store.schedule = Schedule.from_state(index["schedule"])
         store.rng.bit_generator.state = index["rng"]
         store._next_id = int(index["next_id"])
@@ -620,8 +676,14 @@ class ReplayStore:
                     store.load_problems.append(str(exc))
                     log.warning("replay store: skipping %s", exc)
                     continue
-                e = _Entry(int(item["id"]), ep, kind, bool(item.get("demo", False)),
-                           episode_priority(ep.values), int(item.get("rev", 0)))
+                e = _Entry(
+                    int(item["id"]),
+                    ep,
+                    kind,
+                    bool(item.get("demo", False)),
+                    episode_priority(ep.values),
+                    int(item.get("rev", 0)),
+                )
                 (store._dr if kind == "dr" else store._dv).append(e)
                 store._by_id[e.id] = e
         return store
@@ -646,6 +708,37 @@ def _fsync_dir(d: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+class BackgroundSaver:
+    """Saves a store to ``directory`` without stalling its owner: writing the bags of new entries
+    takes seconds for camera episodes, so :meth:`save` with ``background`` writes a
+    :meth:`ReplayStore.snapshot` from a thread (one save at a time; a trigger that finds one
+    running is dropped, the next trigger saves again); without it, it waits and saves in place."""
+
+    def __init__(self, store: ReplayStore, directory: Path, on_error=None):
+        self.store, self.directory, self.on_error = store, Path(directory), on_error
+        self._thread: threading.Thread | None = None
+
+    def save(self, background: bool = False) -> None:
+        if self._thread is not None and self._thread.is_alive():
+            if background:
+                return
+            self._thread.join()
+        if not background:
+            self.store.save(self.directory)
+            return
+        self._thread = threading.Thread(
+            target=self._write, args=(self.store.snapshot(),), daemon=True, name="replay-store-save"
+        )
+        self._thread.start()
+
+    def _write(self, snap: ReplayStore) -> None:
+        try:
+            snap.save(self.directory)
+        except Exception as exc:  # noqa: BLE001 - report, keep running; the next save retries
+            if self.on_error is not None:
+                self.on_error(f"saving the replay store to {self.directory} failed: {exc!r}")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -684,12 +777,15 @@ class EpisodeScheduler:
         return {s: sum(c[s] for c in self.counts) for s in SOURCES}
 
     def state_dict(self) -> dict:
-        return {"counts": [dict(c) for c in self.counts], "rng": self.rng.bit_generator.state,
-                "shared_rng": self.rng is self.store.rng}
+        return {
+            "counts": [dict(c) for c in self.counts],
+            "rng": self.rng.bit_generator.state,
+            "shared_rng": self.rng is self.store.rng,
+        }
 
     def load_state_dict(self, state: dict) -> None:
         counts = state.get("counts") or []
-        for i, c in enumerate(counts[:self.num_slots]):
+        for i, c in enumerate(counts[: self.num_slots]):
             self.counts[i] = {s: int(c.get(s, 0)) for s in SOURCES}
         if not state.get("shared_rng") and self.rng is not self.store.rng and state.get("rng"):
             self.rng.bit_generator.state = state["rng"]

@@ -46,7 +46,9 @@ def check_action(action_space, action: np.ndarray):
             raise InvalidAction(f"discrete action needs 1 value, got {a.size}")
         idx = float(a[0])
         if idx != int(idx) or not (0 <= int(idx) - action_space.start < action_space.n):
-            raise InvalidAction(f"action {idx} outside the discrete range [{action_space.start}, {action_space.start + action_space.n})")
+            raise InvalidAction(
+                f"action {idx} outside the discrete range [{action_space.start}, {action_space.start + action_space.n})"
+            )
         return int(idx)
     if isinstance(action_space, gym.spaces.Box):
         if a.size != int(np.prod(action_space.shape)):
@@ -157,7 +159,16 @@ class Coordinator:
     re-added: only live play produces new episodes.
     """
 
-    def __init__(self, store, num_slots: int, seed: int = 0, task: str = "", window: int = 100, record: bool | None = None, add_successes: bool = True):
+    def __init__(
+        self,
+        store,
+        num_slots: int,
+        seed: int = 0,
+        task: str = "",
+        window: int = 100,
+        record: bool | None = None,
+        add_successes: bool = True,
+    ):
         from ppod_ros.algo.replay import EpisodeScheduler
 
         self.store = store
@@ -171,10 +182,10 @@ class Coordinator:
         self.live_episodes = 0
         self.live_frames = 0
         self.replayed_frames = 0
-        self.source_counts = [Counter() for _ in range(num_slots)]
+        self.source_counts: list[Counter[str]] = [Counter() for _ in range(num_slots)]
         self.lost_episodes = 0
         self.add_successes = add_successes  # False: D_R holds the demonstrations only (PPO+BC without reward buffer)
-        self.running = [[0.0, 0] for _ in range(num_slots)]  # return, length of the live episode
+        self.running: list[list[float]] = [[0.0, 0] for _ in range(num_slots)]  # return, length of the live episode
         # Recording live episodes only matters if anything is ever replayed (rho or phi > 0).
         st = store.stats()
         self.record = (st.get("rho", 0.0) + st.get("phi", 0.0) > 0) if record is None else record
@@ -205,7 +216,7 @@ class Coordinator:
             if self.record:
                 self.recorders[slot].on_step(msg)
             elif msg.done:
-                self._count_live(run[0] > self.store.success_threshold, run[0], run[1])
+                self._count_live(run[0] > self.store.success_threshold, run[0], int(run[1]))
         elif msg.t > 0:
             self.replayed_frames += 1
 
@@ -238,7 +249,8 @@ class Coordinator:
 
     def source_lost(self, slot: int) -> None:
         """The slot's source died mid-episode: the partial episode never enters D_R or D_V."""
-        if self.current[slot] is not None and self.current[slot].kind == "live":
+        d = self.current[slot]
+        if d is not None and d.kind == "live":
             self.recorders[slot].abort()
             self.lost_episodes += 1
         self.current[slot] = None
@@ -271,7 +283,7 @@ class Coordinator:
 
     def stats(self) -> dict:
         s = dict(self.store.stats())
-        total = Counter()
+        total: Counter[str] = Counter()
         for c in self.source_counts:
             total.update(c)
         s.update(

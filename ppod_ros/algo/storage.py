@@ -54,7 +54,7 @@ with very different returns, on one scale.
 
 from __future__ import annotations
 
-from typing import Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import torch
@@ -106,8 +106,9 @@ class RolloutStorage:
         self.returns_computed = False
 
     # ------------------------------------------------------------------ filling
-    def insert(self, env_ids, obs, hidden, starts, actions, logps, values, rewards, terminated, truncated,
-               final_values=None) -> None:
+    def insert(
+        self, env_ids, obs, hidden, starts, actions, logps, values, rewards, terminated, truncated, final_values=None
+    ) -> None:
         """Write one transition for each env in ``env_ids`` (arrays are over those envs, in order).
 
         ``hidden`` may be ``None`` for feed-forward models and ``final_values`` ``None`` when no
@@ -154,8 +155,7 @@ class RolloutStorage:
 
     def _require_full(self, what: str) -> None:
         if not self.full:
-            raise RuntimeError(f"{what} needs a full rollout; env pointers are {self.ptr.tolist()} "
-                               f"of {self.num_steps}")
+            raise RuntimeError(f"{what} needs a full rollout; env pointers are {self.ptr.tolist()} of {self.num_steps}")
 
     # ------------------------------------------------------------------ returns
     def compute_returns(self, last_values, gamma: float, lam: float) -> None:
@@ -187,8 +187,9 @@ class RolloutStorage:
         return ((a - a.mean()) / (std + self.ADV_EPS)).astype(np.float32)
 
     # ------------------------------------------------------------------ minibatches
-    def minibatches(self, num_minibatches: int, recurrent: bool, normalize_advantages: bool = True,
-                    generator=None) -> Iterator[dict[str, torch.Tensor]]:
+    def minibatches(
+        self, num_minibatches: int, recurrent: bool, normalize_advantages: bool = True, generator=None
+    ) -> Iterator[dict[str, torch.Tensor]]:
         """Yield time-major minibatches (see module docstring).
 
         Keys: ``obs (T', n, *obs)``, ``hidden0 (n, H)``, ``starts``, ``logps``, ``values``,

@@ -13,7 +13,8 @@ topic (per slot)    type                                content
 ``camera/image_raw`` ``sensor_msgs/msg/Image``          observation s_t of camera tasks: ``rgb8``, H x W x 3,
                                                         ``step`` = 3 W, ``header.stamp.sec`` = episode uid,
                                                         ``header.stamp.nanosec`` = t, ``header.frame_id`` = ``camera``
-``state``           ``std_msgs/msg/Float64MultiArray``  observation s_t of vector tasks: ``[uid, t, obs_0 .. obs_{D-1}]``
+``state``           ``std_msgs/msg/Float64MultiArray``  observation s_t of vector tasks:
+                                                        ``[uid, t, obs_0 .. obs_{D-1}]``
 ``step``            ``std_msgs/msg/Float64MultiArray``  step record of s_t: ``[uid, t, reward r_t, terminated,
                                                         truncated, behaviour_logp, a_{t-1} ...]``; flags 0/1;
                                                         no action entries at t = 0; replays report logp 0
@@ -69,15 +70,22 @@ T_MAX = 10**9 - 1  # builtin_interfaces/Time.nanosec < 1e9
 
 #: (topic, type, direction, layout) rows for the README table
 WIRE_TABLE = (
-    (TOPIC_IMAGE, MSGTYPE_IMAGE, "source -> learner",
-     f"`{IMAGE_ENCODING}` H x W x 3, `header.stamp.sec` = episode uid, `header.stamp.nanosec` = t, "
-     f"`header.frame_id` = `{IMAGE_FRAME_ID}`"),
+    (
+        TOPIC_IMAGE,
+        MSGTYPE_IMAGE,
+        "source -> learner",
+        f"`{IMAGE_ENCODING}` H x W x 3, `header.stamp.sec` = episode uid, `header.stamp.nanosec` = t, "
+        f"`header.frame_id` = `{IMAGE_FRAME_ID}`",
+    ),
     (TOPIC_STATE, MSGTYPE_FLOAT_ARRAY, "source -> learner", "`data` = [episode_uid, t, obs_0, ..., obs_{D-1}]"),
-    (TOPIC_STEP, MSGTYPE_FLOAT_ARRAY, "source -> learner",
-     "`data` = [episode_uid, t, reward r_t, terminated, truncated, behaviour_logp, a_{t-1}...]; "
-     "flags 0/1; no action entries at t = 0; replays report logp 0"),
-    (TOPIC_ACTION, MSGTYPE_FLOAT_ARRAY, "learner -> source",
-     "`data` = [episode_uid, t, logp, value V(s_t), a_t...]"),
+    (
+        TOPIC_STEP,
+        MSGTYPE_FLOAT_ARRAY,
+        "source -> learner",
+        "`data` = [episode_uid, t, reward r_t, terminated, truncated, behaviour_logp, a_{t-1}...]; "
+        "flags 0/1; no action entries at t = 0; replays report logp 0",
+    ),
+    (TOPIC_ACTION, MSGTYPE_FLOAT_ARRAY, "learner -> source", "`data` = [episode_uid, t, logp, value V(s_t), a_t...]"),
 )
 
 
@@ -129,8 +137,9 @@ def _as_vector(data, header: int, what: str) -> np.ndarray:
 
 
 # --- step record -----------------------------------------------------------------------------
-def encode_step_fields(episode: int, t: int, reward: float, terminated: bool, truncated: bool,
-                       logp: float, action=None) -> np.ndarray:
+def encode_step_fields(
+    episode: int, t: int, reward: float, terminated: bool, truncated: bool, logp: float, action=None
+) -> np.ndarray:
     """``[uid, t, reward, terminated, truncated, logp, action...]`` as float64."""
     act = np.zeros(0) if action is None else np.asarray(action, dtype=np.float64).reshape(-1)
     out = np.empty(STEP_HEADER + act.size, dtype=np.float64)
@@ -142,8 +151,7 @@ def encode_step_fields(episode: int, t: int, reward: float, terminated: bool, tr
 
 def encode_step(msg: StepMsg) -> np.ndarray:
     """The ``step`` topic's data for a :class:`StepMsg` (the observation travels separately)."""
-    return encode_step_fields(msg.episode, msg.t, msg.reward, msg.terminated, msg.truncated,
-                              msg.logp, msg.action)
+    return encode_step_fields(msg.episode, msg.t, msg.reward, msg.terminated, msg.truncated, msg.logp, msg.action)
 
 
 def decode_step(data, obs=None) -> StepMsg:
@@ -157,8 +165,16 @@ def decode_step(data, obs=None) -> StepMsg:
     if not np.all((flags == 0.0) | (flags == 1.0)):
         raise WireError(f"step record ({uid}, {t}): terminated/truncated must be 0 or 1, got {flags.tolist()}")
     action = arr[STEP_HEADER:].copy() if arr.size > STEP_HEADER else None
-    return StepMsg(episode=uid, t=t, obs=obs, reward=float(arr[2]), terminated=bool(arr[3]),
-                   truncated=bool(arr[4]), action=action, logp=float(arr[5]))
+    return StepMsg(
+        episode=uid,
+        t=t,
+        obs=obs,
+        reward=float(arr[2]),
+        terminated=bool(arr[3]),
+        truncated=bool(arr[4]),
+        action=action,
+        logp=float(arr[5]),
+    )
 
 
 # --- action --------------------------------------------------------------------------------
@@ -178,8 +194,7 @@ def encode_action(msg: ActionMsg) -> np.ndarray:
 def decode_action(data) -> ActionMsg:
     arr = _as_vector(data, ACTION_HEADER, "action")
     uid, t = check_key(arr[0], arr[1])
-    return ActionMsg(episode=uid, t=t, action=arr[ACTION_HEADER:].copy(), logp=float(arr[2]),
-                     value=float(arr[3]))
+    return ActionMsg(episode=uid, t=t, action=arr[ACTION_HEADER:].copy(), logp=float(arr[2]), value=float(arr[3]))
 
 
 # --- vector observation ------------------------------------------------------------------------
@@ -208,8 +223,9 @@ def check_image(obs) -> np.ndarray:
     return np.ascontiguousarray(o)
 
 
-def image_from_bytes(data, height: int, width: int, encoding: str = IMAGE_ENCODING,
-                     step: int | None = None) -> np.ndarray:
+def image_from_bytes(
+    data, height: int, width: int, encoding: str = IMAGE_ENCODING, step: int | None = None
+) -> np.ndarray:
     """``uint8 (H, W, 3)`` from an Image's ``data`` (rows of ``step`` bytes, padding dropped)."""
     if encoding != IMAGE_ENCODING:
         raise WireError(f"image encoding '{encoding}', expected '{IMAGE_ENCODING}'")

@@ -50,7 +50,7 @@ def arena_env_id(task: str, reduced: bool = False, namespace: bool = True) -> st
 
 def _specs() -> list[tuple[str, str, dict]]:
     """(bare id, entry point, kwargs) of every project env."""
-    specs = [
+    specs: list[tuple[str, str, dict]] = [
         ("SparseLunarLander-v0", "ppod_ros.envs.sparse:SparseLunarLander", {}),
         ("SparseReacher-v0", "ppod_ros.envs.sparse:SparseReacher", {}),
         ("Corridor-v0", "ppod_ros.envs.toy:Corridor", {}),
@@ -59,8 +59,13 @@ def _specs() -> list[tuple[str, str, dict]]:
     ]
     for task in ARENA_TASKS:
         for reduced in (False, True):
-            specs.append((arena_env_id(task, reduced, namespace=False),
-                          "ppod_ros.envs.arena:make_arena", {"task": task, "reduced": reduced}))
+            specs.append(
+                (
+                    arena_env_id(task, reduced, namespace=False),
+                    "ppod_ros.envs.arena:make_arena",
+                    {"task": task, "reduced": reduced},
+                )
+            )
     return specs
 
 

@@ -64,8 +64,20 @@ import pybullet as p
 from gymnasium import spaces
 
 __all__ = [
-    "TASKS", "ACTION_MEANINGS", "N_ACTIONS", "ArenaSpec", "AgentParams", "Cuboid", "ArenaEnv",
-    "arena_spec", "make_arena", "parse_task", "task_name", "to_spec", "action_index", "action_parts",
+    "TASKS",
+    "ACTION_MEANINGS",
+    "N_ACTIONS",
+    "ArenaSpec",
+    "AgentParams",
+    "Cuboid",
+    "ArenaEnv",
+    "arena_spec",
+    "make_arena",
+    "parse_task",
+    "task_name",
+    "to_spec",
+    "action_index",
+    "action_parts",
 ]
 
 TASKS = ("one_box_easy", "one_box_hard", "two_boxes_easy", "two_boxes_hard")
@@ -208,27 +220,59 @@ class ArenaSpec:
 # ramp x, pillar (x, z) or None, boxes, box mode, agent spawn (x0, x1, z0, z1), time limit.
 _CORNERS = ((10.0, 10.0), (10.0, 30.0), (30.0, 10.0), (30.0, 30.0))
 _TABLE = {
-    "one_box_easy": dict(goal_x=13.5, other_x=22.0, ramp_x=28.0, pillar=None, n_boxes=1,
-                         boxes=((17.75, 9.0),), box_mode="fixed",
-                         region=(0.5, 39.5, 0.5, 39.5), time_limit=1000),
-    "one_box_hard": dict(goal_x=13.5, other_x=22.0, ramp_x=28.0, pillar=None, n_boxes=1,
-                         boxes=_CORNERS, box_mode="choice",
-                         region=(0.5, 39.5, 0.5, 39.5), time_limit=1000),
-    "two_boxes_easy": dict(goal_x=7.5, other_x=22.0, ramp_x=28.0, pillar=None, n_boxes=2,
-                           boxes=_CORNERS, box_mode="choice",
-                           region=(15.0, 20.0, 0.5, 15.0), time_limit=1000),
-    "two_boxes_hard": dict(goal_x=6.5, other_x=25.0, ramp_x=31.0, pillar=(16.0, 20.0), n_boxes=2,
-                           boxes=((10.0, 10.0), (10.0, 30.0)), box_mode="fixed",
-                           region=(15.0, 20.0, 5.0, 10.0), time_limit=1600),
+    "one_box_easy": dict(
+        goal_x=13.5,
+        other_x=22.0,
+        ramp_x=28.0,
+        pillar=None,
+        n_boxes=1,
+        boxes=((17.75, 9.0),),
+        box_mode="fixed",
+        region=(0.5, 39.5, 0.5, 39.5),
+        time_limit=1000,
+    ),
+    "one_box_hard": dict(
+        goal_x=13.5,
+        other_x=22.0,
+        ramp_x=28.0,
+        pillar=None,
+        n_boxes=1,
+        boxes=_CORNERS,
+        box_mode="choice",
+        region=(0.5, 39.5, 0.5, 39.5),
+        time_limit=1000,
+    ),
+    "two_boxes_easy": dict(
+        goal_x=7.5,
+        other_x=22.0,
+        ramp_x=28.0,
+        pillar=None,
+        n_boxes=2,
+        boxes=_CORNERS,
+        box_mode="choice",
+        region=(15.0, 20.0, 0.5, 15.0),
+        time_limit=1000,
+    ),
+    "two_boxes_hard": dict(
+        goal_x=6.5,
+        other_x=25.0,
+        ramp_x=31.0,
+        pillar=(16.0, 20.0),
+        n_boxes=2,
+        boxes=((10.0, 10.0), (10.0, 30.0)),
+        box_mode="fixed",
+        region=(15.0, 20.0, 5.0, 10.0),
+        time_limit=1600,
+    ),
 }
 # Reduced variants: geometry x 0.5 (arena 20 x 20, blocks 1 high, boxes 2 x 1 x 2, ramp 4 x 1 x 4,
 # goal diameter 1.5), the same 0.5 clearance in the gaps, a smaller agent, 64 x 64 pixels and these
 # time limits (frames).
 REDUCED_SCALE = 0.5
-REDUCED_TIME_LIMIT = {"one_box_easy": 500, "one_box_hard": 600, "two_boxes_easy": 800,
-                      "two_boxes_hard": 900}
-REDUCED_AGENT = AgentParams(half_length=0.4, half_width=0.3, half_height=0.3, forward_speed=8.0,
-                            backward_speed=4.0, max_accel=50.0)
+REDUCED_TIME_LIMIT = {"one_box_easy": 500, "one_box_hard": 600, "two_boxes_easy": 800, "two_boxes_hard": 900}
+REDUCED_AGENT = AgentParams(
+    half_length=0.4, half_width=0.3, half_height=0.3, forward_speed=8.0, backward_speed=4.0, max_accel=50.0
+)
 REDUCED_BOX_MASS = 1.0
 CLEARANCE = 0.5
 BOX_MASS = 1.5
@@ -264,20 +308,34 @@ def arena_spec(task: str, reduced: bool = False, **overrides) -> ArenaSpec:
         gaps = ((p_left - (box + c), p_left), (p_right, other.x0))
         goal_right = gaps[0][0]
     gx = t["goal_x"] * s
-    goal_block = Cuboid("goal_block", 2 * gx - goal_right, goal_right, row_y - half_depth,
-                        row_y + half_depth, 0.0, h)
+    goal_block = Cuboid("goal_block", 2 * gx - goal_right, goal_right, row_y - half_depth, row_y + half_depth, 0.0, h)
     ramp = Cuboid("ramp", ramp_x0, ramp_x1, row_y - 4.0 * s, row_y + 4.0 * s, 0.0, h)
     goal_r = 1.5 * s
     spec = ArenaSpec(
-        task=task, reduced=reduced, size=size, wall_height=2.5 * s, row_y=row_y, block_height=h,
-        goal_block=goal_block, other_block=other, pillar=pillar, ramp=ramp,
-        goal_center=(gx, row_y, h + goal_r), goal_radius=goal_r,
-        box_half=(box / 2, box / 2, h / 2), n_boxes=t["n_boxes"],
-        box_candidates=boxes, box_mode=t["box_mode"],
+        task=task,
+        reduced=reduced,
+        size=size,
+        wall_height=2.5 * s,
+        row_y=row_y,
+        block_height=h,
+        goal_block=goal_block,
+        other_block=other,
+        pillar=pillar,
+        ramp=ramp,
+        goal_center=(gx, row_y, h + goal_r),
+        goal_radius=goal_r,
+        box_half=(box / 2, box / 2, h / 2),
+        n_boxes=t["n_boxes"],
+        box_candidates=boxes,
+        box_mode=t["box_mode"],
         agent_region=tuple(v * s for v in t["region"]),
         time_limit=REDUCED_TIME_LIMIT[task] if reduced else t["time_limit"],
-        gaps=gaps, clearance=c, agent=REDUCED_AGENT if reduced else AgentParams(),
-        resolution=64 if reduced else 84, scale=s, box_mass=REDUCED_BOX_MASS if reduced else BOX_MASS,
+        gaps=gaps,
+        clearance=c,
+        agent=REDUCED_AGENT if reduced else AgentParams(),
+        resolution=64 if reduced else 84,
+        scale=s,
+        box_mass=REDUCED_BOX_MASS if reduced else BOX_MASS,
     )
     return replace(spec, **overrides) if overrides else spec
 
@@ -352,10 +410,21 @@ class ArenaEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 15}
 
-    def __init__(self, task: str = "one_box_easy", reduced: bool = False, resolution=None,
-                 frame_skip: int = 2, time_limit: int | None = None, time_discount: bool = False,
-                 render_mode: str | None = None, render_size: int = 256, floor_texture: bool = True,
-                 substeps: int = SUBSTEPS_PER_FRAME, solver_iterations: int = 10, floor_cells: int = 4):
+    def __init__(
+        self,
+        task: str = "one_box_easy",
+        reduced: bool = False,
+        resolution=None,
+        frame_skip: int = 2,
+        time_limit: int | None = None,
+        time_discount: bool = False,
+        render_mode: str | None = None,
+        render_size: int = 256,
+        floor_texture: bool = True,
+        substeps: int = SUBSTEPS_PER_FRAME,
+        solver_iterations: int = 10,
+        floor_cells: int = 4,
+    ):
         task, red2 = parse_task(task)
         self.arena = arena_spec(task, reduced or red2)
         if time_limit is not None:
@@ -387,9 +456,9 @@ class ArenaEnv(gym.Env):
         self._floor_texture = floor_texture
         self._floor_cells = int(floor_cells)
         self._build()
-        self._proj = p.computeProjectionMatrixFOV(sp.agent.fov_deg, self.width / self.height,
-                                                  0.02 * sp.scale, 2.0 * sp.size,
-                                                  physicsClientId=self._cid)
+        self._proj = p.computeProjectionMatrixFOV(
+            sp.agent.fov_deg, self.width / self.height, 0.02 * sp.scale, 2.0 * sp.size, physicsClientId=self._cid
+        )
         self._frame = 0
         self._steps = 0
         self._success = False
@@ -411,16 +480,23 @@ class ArenaEnv(gym.Env):
         h = r.z1
         # wedge: bottom rectangle, top edge at x = -hx (high end, towards the other block)
         v = {
-            "b0": (-hx, -hy, 0), "b1": (hx, -hy, 0), "b2": (hx, hy, 0), "b3": (-hx, hy, 0),
-            "t0": (-hx, -hy, h), "t3": (-hx, hy, h),
+            "b0": (-hx, -hy, 0),
+            "b1": (hx, -hy, 0),
+            "b2": (hx, hy, 0),
+            "b3": (-hx, hy, 0),
+            "t0": (-hx, -hy, h),
+            "t3": (-hx, hy, h),
         }
         col = p.createCollisionShape(p.GEOM_MESH, vertices=list(v.values()), physicsClientId=cid)
         faces = [  # outward-facing triangles
-            ("b0", "t0", "t3"), ("b0", "t3", "b3"),  # high end (-x), vertical
-            ("b1", "t3", "t0"), ("b1", "b2", "t3"),  # slope
+            ("b0", "t0", "t3"),
+            ("b0", "t3", "b3"),  # high end (-x), vertical
+            ("b1", "t3", "t0"),
+            ("b1", "b2", "t3"),  # slope
             ("b0", "b1", "t0"),  # side -y
             ("b3", "t3", "b2"),  # side +y
-            ("b0", "b3", "b2"), ("b0", "b2", "b1"),  # bottom
+            ("b0", "b3", "b2"),
+            ("b0", "b2", "b1"),  # bottom
         ]
         verts, normals, idx = [], [], []
         for f in faces:
@@ -431,8 +507,9 @@ class ArenaEnv(gym.Env):
                 idx.append(len(verts))
                 verts.append(q.tolist())
                 normals.append(n.tolist())
-        vis = p.createVisualShape(p.GEOM_MESH, vertices=verts, indices=idx, normals=normals,
-                                  rgbaColor=COLORS["ramp"], physicsClientId=cid)
+        vis = p.createVisualShape(
+            p.GEOM_MESH, vertices=verts, indices=idx, normals=normals, rgbaColor=COLORS["ramp"], physicsClientId=cid
+        )
         body = p.createMultiBody(0, col, vis, (cx, cy, 0.0), physicsClientId=cid)
         p.changeDynamics(body, -1, lateralFriction=1.0, physicsClientId=cid)
         return body
@@ -441,9 +518,12 @@ class ArenaEnv(gym.Env):
         sp, cid = self.arena, self._cid
         p.resetSimulation(physicsClientId=cid)
         p.setGravity(0, 0, -GRAVITY, physicsClientId=cid)
-        p.setPhysicsEngineParameter(fixedTimeStep=self.physics_dt,
-                                    numSolverIterations=self.solver_iterations,
-                                    numSubSteps=0, physicsClientId=cid)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=self.physics_dt,
+            numSolverIterations=self.solver_iterations,
+            numSubSteps=0,
+            physicsClientId=cid,
+        )
         S, t = sp.size, 1.0
         # floor: a box for collisions, a textured quad (a 20 x 20 checkerboard) for the camera
         col = p.createCollisionShape(p.GEOM_BOX, halfExtents=(S / 2, S / 2, t / 2), physicsClientId=cid)
@@ -457,34 +537,43 @@ class ArenaEnv(gym.Env):
             for i in range(n):
                 a = j * (n + 1) + i
                 idx += [a, a + 1, a + n + 2, a, a + n + 2, a + n + 1]
-        vis = p.createVisualShape(p.GEOM_MESH, vertices=quad, indices=idx,
-                                  normals=[[0, 0, 1]] * len(quad), uvs=uvs,
-                                  rgbaColor=(1, 1, 1, 1) if self._floor_texture else COLORS["floor"],
-                                  physicsClientId=cid)
+        vis = p.createVisualShape(
+            p.GEOM_MESH,
+            vertices=quad,
+            indices=idx,
+            normals=[[0, 0, 1]] * len(quad),
+            uvs=uvs,
+            rgbaColor=(1, 1, 1, 1) if self._floor_texture else COLORS["floor"],
+            physicsClientId=cid,
+        )
         self._floor = p.createMultiBody(0, col, vis, (S / 2, S / 2, -t / 2), physicsClientId=cid)
         p.changeDynamics(self._floor, -1, lateralFriction=1.0, physicsClientId=cid)
         if self._floor_texture:
             tex = p.loadTexture(_floor_texture(20), physicsClientId=cid)
             p.changeVisualShape(self._floor, -1, textureUniqueId=tex, physicsClientId=cid)
         H = sp.wall_height
-        for c in (Cuboid("wall_w", -t, 0, -t, S + t, 0, H), Cuboid("wall_e", S, S + t, -t, S + t, 0, H),
-                  Cuboid("wall_s", 0, S, -t, 0, 0, H), Cuboid("wall_n", 0, S, S, S + t, 0, H)):
+        for c in (
+            Cuboid("wall_w", -t, 0, -t, S + t, 0, H),
+            Cuboid("wall_e", S, S + t, -t, S + t, 0, H),
+            Cuboid("wall_s", 0, S, -t, 0, 0, H),
+            Cuboid("wall_n", 0, S, S, S + t, 0, H),
+        ):
             self._static_box(c, COLORS["wall"])
-        self._blocks = [self._static_box(b, COLORS["pillar" if b.name == "pillar" else "block"])
-                        for b in sp.blocks]
+        self._blocks = [self._static_box(b, COLORS["pillar" if b.name == "pillar" else "block"]) for b in sp.blocks]
         self._ramp = self._ramp_body(sp.ramp)
-        vis = p.createVisualShape(p.GEOM_SPHERE, radius=sp.goal_radius, rgbaColor=COLORS["goal"],
-                                  physicsClientId=cid)
+        vis = p.createVisualShape(p.GEOM_SPHERE, radius=sp.goal_radius, rgbaColor=COLORS["goal"], physicsClientId=cid)
         self._goal = p.createMultiBody(0, -1, vis, sp.goal_center, physicsClientId=cid)
         # the moving bodies: made here, and made again at every reset (see _make_movers)
-        box_shape = (p.createCollisionShape(p.GEOM_BOX, halfExtents=sp.box_half, physicsClientId=cid),
-                     p.createVisualShape(p.GEOM_BOX, halfExtents=sp.box_half, rgbaColor=COLORS["box"],
-                                         physicsClientId=cid))
+        box_shape = (
+            p.createCollisionShape(p.GEOM_BOX, halfExtents=sp.box_half, physicsClientId=cid),
+            p.createVisualShape(p.GEOM_BOX, halfExtents=sp.box_half, rgbaColor=COLORS["box"], physicsClientId=cid),
+        )
         ag = sp.agent
         he = (ag.half_length, ag.half_width, ag.half_height)
-        agent_shape = (p.createCollisionShape(p.GEOM_BOX, halfExtents=he, physicsClientId=cid),
-                       p.createVisualShape(p.GEOM_BOX, halfExtents=he, rgbaColor=COLORS["agent"],
-                                           physicsClientId=cid))
+        agent_shape = (
+            p.createCollisionShape(p.GEOM_BOX, halfExtents=he, physicsClientId=cid),
+            p.createVisualShape(p.GEOM_BOX, halfExtents=he, rgbaColor=COLORS["agent"], physicsClientId=cid),
+        )
         self._shapes = (box_shape, agent_shape)
         self._boxes, self._agent = [], None
         self._make_movers()
@@ -500,16 +589,33 @@ class ArenaEnv(gym.Env):
         self._boxes = []
         for i in range(sp.n_boxes):
             b = p.createMultiBody(sp.box_mass, bcol, bvis, (3.0 * i, -10.0, -10.0), physicsClientId=cid)
-            p.changeDynamics(b, -1, lateralFriction=BOX_FRICTION, linearDamping=0.0, angularDamping=0.0,
-                             localInertiaDiagonal=(_BIG_INERTIA,) * 3, restitution=0.0,
-                             activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=cid)
+            p.changeDynamics(
+                b,
+                -1,
+                lateralFriction=BOX_FRICTION,
+                linearDamping=0.0,
+                angularDamping=0.0,
+                localInertiaDiagonal=(_BIG_INERTIA,) * 3,
+                restitution=0.0,
+                activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING,
+                physicsClientId=cid,
+            )
             self._boxes.append(b)
         ag = sp.agent
         self._agent = p.createMultiBody(ag.mass, acol, avis, (-10.0, -10.0, -10.0), physicsClientId=cid)
-        p.changeDynamics(self._agent, -1, lateralFriction=0.0, spinningFriction=0.0, rollingFriction=0.0,
-                         linearDamping=0.0, angularDamping=0.0, restitution=0.0,
-                         localInertiaDiagonal=(_BIG_INERTIA,) * 3,
-                         activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING, physicsClientId=cid)
+        p.changeDynamics(
+            self._agent,
+            -1,
+            lateralFriction=0.0,
+            spinningFriction=0.0,
+            rollingFriction=0.0,
+            linearDamping=0.0,
+            angularDamping=0.0,
+            restitution=0.0,
+            localInertiaDiagonal=(_BIG_INERTIA,) * 3,
+            activationState=p.ACTIVATION_STATE_DISABLE_SLEEPING,
+            physicsClientId=cid,
+        )
 
     # -- sampling -------------------------------------------------------------------------------
     def _sample_boxes(self) -> list[tuple[float, float]]:
@@ -585,14 +691,16 @@ class ArenaEnv(gym.Env):
         a = math.hypot(ax, ay)
         if a > ag.max_accel:
             ax, ay = ax * ag.max_accel / a, ay * ag.max_accel / a
-        p.applyExternalForce(self._agent, -1, (ag.mass * ax, ag.mass * ay, 0.0), pos, p.WORLD_FRAME,
-                             physicsClientId=cid)
+        p.applyExternalForce(
+            self._agent, -1, (ag.mass * ax, ag.mass * ay, 0.0), pos, p.WORLD_FRAME, physicsClientId=cid
+        )
         w = (0.0, -ag.turn_rate, ag.turn_rate)[turn]
         if lin[2] > 0.0 and pos[2] - ag.half_height >= self.arena.block_height - 0.01:
             # over the top of the ramp: nothing is higher than the blocks, so no upward speed is
             # left to carry on with (the robot keeps to the ground instead of hopping off the crest)
-            p.resetBaseVelocity(self._agent, linearVelocity=(lin[0], lin[1], 0.0),
-                                angularVelocity=(0.0, 0.0, w), physicsClientId=cid)
+            p.resetBaseVelocity(
+                self._agent, linearVelocity=(lin[0], lin[1], 0.0), angularVelocity=(0.0, 0.0, w), physicsClientId=cid
+            )
             return
         p.resetBaseVelocity(self._agent, angularVelocity=(0.0, 0.0, w), physicsClientId=cid)
 
@@ -601,8 +709,7 @@ class ArenaEnv(gym.Env):
         cid = self._cid
         pos, orn = p.getBasePositionAndOrientation(self._agent, physicsClientId=cid)
         if abs(orn[0]) > 1e-6 or abs(orn[1]) > 1e-6:
-            p.resetBasePositionAndOrientation(self._agent, pos, _yaw_quat(_quat_yaw(orn)),
-                                              physicsClientId=cid)
+            p.resetBasePositionAndOrientation(self._agent, pos, _yaw_quat(_quat_yaw(orn)), physicsClientId=cid)
 
     def _goal_reached(self) -> bool:
         sp = self.arena
@@ -617,7 +724,7 @@ class ArenaEnv(gym.Env):
         lx, ly = c * dx + s * dy, -s * dx + c * dy
         qx = max(abs(lx) - sp.agent.half_length, 0.0)
         qy = max(abs(ly) - sp.agent.half_width, 0.0)
-        return qx * qx + qy * qy <= sp.goal_radius ** 2
+        return qx * qx + qy * qy <= sp.goal_radius**2
 
     def step(self, action):
         if self._done:
@@ -662,10 +769,16 @@ class ArenaEnv(gym.Env):
     def _render_obs(self) -> np.ndarray:
         eye, target, up = self.camera_pose()
         view = p.computeViewMatrix(eye, target, up, physicsClientId=self._cid)
-        _, _, rgba, _, _ = p.getCameraImage(self.width, self.height, view, self._proj,
-                                            renderer=p.ER_TINY_RENDERER,
-                                            flags=p.ER_NO_SEGMENTATION_MASK, shadow=0,
-                                            physicsClientId=self._cid)
+        _, _, rgba, _, _ = p.getCameraImage(
+            self.width,
+            self.height,
+            view,
+            self._proj,
+            renderer=p.ER_TINY_RENDERER,
+            flags=p.ER_NO_SEGMENTATION_MASK,
+            shadow=0,
+            physicsClientId=self._cid,
+        )
         rgba = np.asarray(rgba, dtype=np.uint8).reshape(self.height, self.width, 4)
         return np.ascontiguousarray(rgba[..., :3])
 
@@ -674,10 +787,12 @@ class ArenaEnv(gym.Env):
         cid = self._cid
         pos, orn = p.getBasePositionAndOrientation(self._agent, physicsClientId=cid)
         lin, _ = p.getBaseVelocity(self._agent, physicsClientId=cid)
-        boxes = np.array([p.getBasePositionAndOrientation(b, physicsClientId=cid)[0] for b in self._boxes],
-                         dtype=np.float64).reshape(-1, 3)
-        box_vel = np.array([p.getBaseVelocity(b, physicsClientId=cid)[0] for b in self._boxes],
-                           dtype=np.float64).reshape(-1, 3)
+        boxes = np.array(
+            [p.getBasePositionAndOrientation(b, physicsClientId=cid)[0] for b in self._boxes], dtype=np.float64
+        ).reshape(-1, 3)
+        box_vel = np.array(
+            [p.getBaseVelocity(b, physicsClientId=cid)[0] for b in self._boxes], dtype=np.float64
+        ).reshape(-1, 3)
         return {
             "agent_pos": np.array(pos, dtype=np.float64),
             "agent_yaw": _quat_yaw(orn),
@@ -689,9 +804,16 @@ class ArenaEnv(gym.Env):
 
     def _info(self) -> dict:
         info = self.state()
-        info.update(task=self.task, reduced=self.reduced, frame=self._frame, step=self._steps,
-                    time_limit=self.arena.time_limit, frame_skip=self.frame_skip,
-                    success=self._success, is_success=self._success)
+        info.update(
+            task=self.task,
+            reduced=self.reduced,
+            frame=self._frame,
+            step=self._steps,
+            time_limit=self.arena.time_limit,
+            frame_skip=self.frame_skip,
+            success=self._success,
+            is_success=self._success,
+        )
         return info
 
     # -- pictures -------------------------------------------------------------------------------
@@ -700,8 +822,7 @@ class ArenaEnv(gym.Env):
             return None
         return self.render_view("chase", self.render_size, self.render_size)
 
-    def render_view(self, view: str = "overview", width: int = 512, height: int = 384,
-                    renderer=None) -> np.ndarray:
+    def render_view(self, view: str = "overview", width: int = 512, height: int = 384, renderer=None) -> np.ndarray:
         """Third-person pictures: ``"overview"`` (the whole arena from a high corner), ``"top"``
         (straight down) or ``"chase"`` (behind and above the agent)."""
         sp, cid = self.arena, self._cid
@@ -710,8 +831,9 @@ class ArenaEnv(gym.Env):
             vm = p.computeViewMatrix((S / 2, S / 2, 2.2 * S), (S / 2, S / 2, 0), (0, 1, 0), physicsClientId=cid)
             pm = p.computeProjectionMatrixFOV(30, width / height, 0.1, 4 * S, physicsClientId=cid)
         elif view == "overview":
-            vm = p.computeViewMatrix((S * 0.5, -0.45 * S, 0.75 * S), (S * 0.5, S * 0.52, 0), (0, 0, 1),
-                                     physicsClientId=cid)
+            vm = p.computeViewMatrix(
+                (S * 0.5, -0.45 * S, 0.75 * S), (S * 0.5, S * 0.52, 0), (0, 0, 1), physicsClientId=cid
+            )
             pm = p.computeProjectionMatrixFOV(45, width / height, 0.1, 4 * S, physicsClientId=cid)
         elif view == "chase":
             pos, orn = p.getBasePositionAndOrientation(self._agent, physicsClientId=cid)
@@ -722,11 +844,17 @@ class ArenaEnv(gym.Env):
             pm = p.computeProjectionMatrixFOV(60, width / height, 0.05, 4 * S, physicsClientId=cid)
         else:
             raise ValueError(f"unknown view {view!r}")
-        _, _, rgba, _, _ = p.getCameraImage(width, height, vm, pm,
-                                            renderer=p.ER_TINY_RENDERER if renderer is None else renderer,
-                                            flags=p.ER_NO_SEGMENTATION_MASK,
-                                            lightDirection=(0.4, -0.6, 1.0), shadow=1,
-                                            physicsClientId=cid)
+        _, _, rgba, _, _ = p.getCameraImage(
+            width,
+            height,
+            vm,
+            pm,
+            renderer=p.ER_TINY_RENDERER if renderer is None else renderer,
+            flags=p.ER_NO_SEGMENTATION_MASK,
+            lightDirection=(0.4, -0.6, 1.0),
+            shadow=1,
+            physicsClientId=cid,
+        )
         return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3].copy()
 
     def close(self):

@@ -30,8 +30,16 @@ import numpy as np
 from .arena import TASKS, ArenaEnv, arena_spec, make_arena, parse_task, task_name
 from .teleop import ArenaTeleop, twist_to_action
 
-__all__ = ["ALL_TASK_NAMES", "DATA_DIR", "record_teleop_episode", "make_arena_demos", "demo_path",
-           "teleop_success", "replay_states", "main"]
+__all__ = [
+    "ALL_TASK_NAMES",
+    "DATA_DIR",
+    "record_teleop_episode",
+    "make_arena_demos",
+    "demo_path",
+    "teleop_success",
+    "replay_states",
+    "main",
+]
 
 ALL_TASK_NAMES = tuple(task_name(t, r) for r in (False, True) for t in TASKS)
 DATA_DIR = Path(__file__).resolve().parents[1] / "data" / "demos"
@@ -98,23 +106,32 @@ def record_teleop_episode(env: ArenaEnv, seed: int, via_twist: bool = True, keep
         truncated=np.asarray(truncs, dtype=bool),
         logps=np.zeros(T, dtype=np.float64),
         values=np.full(T + 1, np.nan, dtype=np.float64),
-        meta={"task": task_name(base.task, base.reduced), "seed": int(seed), "success": success,
-              "return": float(np.sum(rewards)), "length": T, "source": "teleop",
-              "env_id": _env_id(base.task, base.reduced), "frame_skip": base.frame_skip,
-              "resolution": [base.height, base.width], "time_limit": base.arena.time_limit},
+        meta={
+            "task": task_name(base.task, base.reduced),
+            "seed": int(seed),
+            "success": success,
+            "return": float(np.sum(rewards)),
+            "length": T,
+            "source": "teleop",
+            "env_id": _env_id(base.task, base.reduced),
+            "frame_skip": base.frame_skip,
+            "resolution": [base.height, base.width],
+            "time_limit": base.arena.time_limit,
+        },
     )
     return ep, states
 
 
-def make_arena_demos(out_dir=None, tasks=None, seed: int = 0, overwrite: bool = True,
-                     max_tries: int = 20, log=print) -> list[Path]:
+def make_arena_demos(
+    out_dir=None, tasks=None, seed: int = 0, overwrite: bool = True, max_tries: int = 20, log=print
+) -> list[Path]:
     """Record one successful tele-operator demonstration per task into
     ``<out_dir>/<task>/demo_000.mcap`` (``out_dir`` default ``ppod_ros/data/demos``).
 
     ``tasks``: names as in :data:`ALL_TASK_NAMES` (default all eight, full and ``_mini``). The demo
     of a task comes from the first seed ``seed, seed + 1, ...`` whose episode succeeds.
     """
-    from ppod_ros.core.episode import write_episode
+    from ppod_ros.io.bags import write_episode
 
     out_dir = DATA_DIR if out_dir is None else Path(out_dir)
     paths = []
@@ -167,12 +184,17 @@ def teleop_success(task: str, seeds=range(50), via_twist: bool = True, resolutio
     finally:
         env.close()
     n = len(lengths) + len(failed)
-    return {"task": task_name(base, reduced), "episodes": n, "successes": len(lengths),
-            "success_rate": len(lengths) / max(n, 1), "failed_seeds": failed,
-            "mean_length": float(np.mean(lengths)) if lengths else None,
-            "max_length": int(np.max(lengths)) if lengths else None,
-            "limit_steps": math.ceil(env.arena.time_limit / env.frame_skip),
-            "seconds": time.perf_counter() - t0}
+    return {
+        "task": task_name(base, reduced),
+        "episodes": n,
+        "successes": len(lengths),
+        "success_rate": len(lengths) / max(n, 1),
+        "failed_seeds": failed,
+        "mean_length": float(np.mean(lengths)) if lengths else None,
+        "max_length": int(np.max(lengths)) if lengths else None,
+        "limit_steps": math.ceil(env.arena.time_limit / env.frame_skip),
+        "seconds": time.perf_counter() - t0,
+    }
 
 
 def replay_states(task: str, actions, seed: int, frame_skip: int = 2) -> list[dict]:
@@ -256,32 +278,63 @@ def draw_layout(ax, spec, boxes=None, dims: bool = True, spawn: bool = True) -> 
     ax.add_patch(mp.Rectangle((0, 0), S, S, facecolor="#efe9e1", edgecolor="k", lw=1.5))
     if spawn:
         x0, x1, y0, y1 = spec.agent_region
-        ax.add_patch(mp.Rectangle((x0, y0), x1 - x0, y1 - y0, facecolor="none", edgecolor="tab:blue",
-                                  lw=1.0, ls="--"))
-        ax.text(x0 + 0.3 * spec.scale, y1 - 1.0 * spec.scale, "agent spawn", color="tab:blue", fontsize=7,
-                va="top")
+        ax.add_patch(mp.Rectangle((x0, y0), x1 - x0, y1 - y0, facecolor="none", edgecolor="tab:blue", lw=1.0, ls="--"))
+        ax.text(x0 + 0.3 * spec.scale, y1 - 1.0 * spec.scale, "agent spawn", color="tab:blue", fontsize=7, va="top")
     for b in spec.blocks:
-        _rect(ax, b.x0, b.x1, b.y0, b.y1, "#9cc3df" if b.name != "pillar" else "#6f9fc6",
-              {"goal_block": "goal\nblock", "other_block": "block", "pillar": "pillar"}[b.name])
+        _rect(
+            ax,
+            b.x0,
+            b.x1,
+            b.y0,
+            b.y1,
+            "#9cc3df" if b.name != "pillar" else "#6f9fc6",
+            {"goal_block": "goal\nblock", "other_block": "block", "pillar": "pillar"}[b.name],
+        )
     r = spec.ramp
     _rect(ax, r.x0, r.x1, r.y0, r.y1, "#ff66ff", "ramp\n(up to -x)")
-    ax.annotate("", xy=(r.x0 + 0.5 * spec.scale, r.y0 + 0.8 * spec.scale),
-                xytext=(r.x1 - 0.5 * spec.scale, r.y0 + 0.8 * spec.scale),
-                arrowprops=dict(arrowstyle="->", lw=1))
+    ax.annotate(
+        "",
+        xy=(r.x0 + 0.5 * spec.scale, r.y0 + 0.8 * spec.scale),
+        xytext=(r.x1 - 0.5 * spec.scale, r.y0 + 0.8 * spec.scale),
+        arrowprops=dict(arrowstyle="->", lw=1),
+    )
     g = spec.goal_center
     ax.add_patch(mp.Circle((g[0], g[1]), spec.goal_radius, facecolor="#22cc33", edgecolor="k", alpha=0.8))
     for x0, x1 in spec.gaps:
-        ax.add_patch(mp.Rectangle((x0, spec.row_y - spec.row_half_depth), x1 - x0, 2 * spec.row_half_depth,
-                                  facecolor="none", edgecolor="tab:red", hatch="//", lw=0.8))
+        ax.add_patch(
+            mp.Rectangle(
+                (x0, spec.row_y - spec.row_half_depth),
+                x1 - x0,
+                2 * spec.row_half_depth,
+                facecolor="none",
+                edgecolor="tab:red",
+                hatch="//",
+                lw=0.8,
+            )
+        )
         if dims:
-            ax.annotate(f"gap {x1 - x0:g}", ((x0 + x1) / 2, spec.row_y + spec.row_half_depth + 0.4 * spec.scale),
-                        ha="center", va="bottom", fontsize=7, color="tab:red")
+            ax.annotate(
+                f"gap {x1 - x0:g}",
+                ((x0 + x1) / 2, spec.row_y + spec.row_half_depth + 0.4 * spec.scale),
+                ha="center",
+                va="bottom",
+                fontsize=7,
+                color="tab:red",
+            )
     bh = spec.box_half[0]
     cands = spec.box_candidates
     for i, (cx, cy) in enumerate(cands):
         placed = boxes is None and spec.box_mode == "fixed"
-        _rect(ax, cx - bh, cx + bh, cy - bh, cy + bh, "#b98a55" if placed else "none",
-              "box" if placed else "", ls="-" if placed else ":")
+        _rect(
+            ax,
+            cx - bh,
+            cx + bh,
+            cy - bh,
+            cy + bh,
+            "#b98a55" if placed else "none",
+            "box" if placed else "",
+            ls="-" if placed else ":",
+        )
         if spec.box_mode == "choice":
             ax.text(cx, cy, "ABCD"[i], ha="center", va="center", fontsize=9, color="#7a5320")
     if boxes is not None:
@@ -290,10 +343,12 @@ def draw_layout(ax, spec, boxes=None, dims: bool = True, spawn: bool = True) -> 
     if dims:
         blocks = [spec.goal_block, spec.other_block] + ([spec.pillar] if spec.pillar else [])
         for b in blocks:
-            ax.annotate(f"{b.x0:g}..{b.x1:g}", ((b.x0 + b.x1) / 2, b.y0 - 0.4 * spec.scale), ha="center",
-                        va="top", fontsize=6)
-        ax.annotate(f"{r.x0:g}..{r.x1:g}", ((r.x0 + r.x1) / 2, r.y0 - 0.4 * spec.scale), ha="center",
-                    va="top", fontsize=6)
+            ax.annotate(
+                f"{b.x0:g}..{b.x1:g}", ((b.x0 + b.x1) / 2, b.y0 - 0.4 * spec.scale), ha="center", va="top", fontsize=6
+            )
+        ax.annotate(
+            f"{r.x0:g}..{r.x1:g}", ((r.x0 + r.x1) / 2, r.y0 - 0.4 * spec.scale), ha="center", va="top", fontsize=6
+        )
     ax.set_xlim(-0.5, S + 0.5)
     ax.set_ylim(-0.5, S + 0.5)
     ax.set_aspect("equal")
@@ -313,8 +368,7 @@ def layout(out_dir=None) -> list[Path]:
             spec = arena_spec(t, red)
             ax = axes[j, i]
             draw_layout(ax, spec)
-            ax.set_title(f"{task_name(t, red)}  ({spec.size:g} x {spec.size:g}, {spec.time_limit} frames)",
-                         fontsize=10)
+            ax.set_title(f"{task_name(t, red)}  ({spec.size:g} x {spec.size:g}, {spec.time_limit} frames)", fontsize=10)
             ax.set_xlabel("x")
             ax.set_ylabel("z (table) = PyBullet y")
     fig.tight_layout()
@@ -326,7 +380,7 @@ def layout(out_dir=None) -> list[Path]:
 
 
 def _load_demo(task: str, demo=None):
-    from ppod_ros.core.episode import read_episode
+    from ppod_ros.io.bags import read_episode
 
     path = Path(demo) if demo is not None else demo_path(task)
     return read_episode(path), path
@@ -361,8 +415,10 @@ def trajectory(task: str, demo=None, seed: int | None = None, out=None) -> Path:
     if seed is None:
         ep, _ = _load_demo(name, demo)
         if ep.meta.get("seed") is None:
-            raise ValueError(f"{name}: the demonstration has no reset seed in its metadata, so it cannot be "
-                             "replayed (a tele-op capture after the simulator's first episode); pass --seed")
+            raise ValueError(
+                f"{name}: the demonstration has no reset seed in its metadata, so it cannot be "
+                "replayed (a tele-op capture after the simulator's first episode); pass --seed"
+            )
         states = replay_states(name, ep.actions[:, 0], ep.meta["seed"], ep.meta.get("frame_skip", 2))
         label = f"demonstration (seed {ep.meta['seed']}, {len(ep)} steps)"
     else:
@@ -404,13 +460,14 @@ def trajectory(task: str, demo=None, seed: int | None = None, out=None) -> Path:
 
 # ----------------------------------------------------------------------------------------------
 def _table(rows) -> str:
-    lines = ["| task | success | mean length (steps) | max length | limit (steps) |",
-             "|---|---|---|---|---|"]
+    lines = ["| task | success | mean length (steps) | max length | limit (steps) |", "|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['task']} | {r['successes']}/{r['episodes']} ({100 * r['success_rate']:.0f} %) | "
-                     f"{r['mean_length']:.0f} | {r['max_length']} | {r['limit_steps']} |"
-                     if r["mean_length"] is not None else
-                     f"| {r['task']} | 0/{r['episodes']} | - | - | {r['limit_steps']} |")
+        lines.append(
+            f"| {r['task']} | {r['successes']}/{r['episodes']} ({100 * r['success_rate']:.0f} %) | "
+            f"{r['mean_length']:.0f} | {r['max_length']} | {r['limit_steps']} |"
+            if r["mean_length"] is not None
+            else f"| {r['task']} | 0/{r['episodes']} | - | - | {r['limit_steps']} |"
+        )
     return "\n".join(lines)
 
 
@@ -432,8 +489,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p = sub.add_parser("layout", help="top-down diagrams of all tasks")
     p.add_argument("--out", type=Path, help="folder (default docs/img)")
-    for name, helptext in (("strip", "first-person frames of a demonstration"),
-                           ("trajectory", "X-Y / X-Z trajectory plot of an episode (Fig. S1 style)")):
+    for name, helptext in (
+        ("strip", "first-person frames of a demonstration"),
+        ("trajectory", "X-Y / X-Z trajectory plot of an episode (Fig. S1 style)"),
+    ):
         p = sub.add_parser(name, help=helptext)
         p.add_argument("task")
         p.add_argument("--demo", type=Path, help="bag (default: the task's demonstration)")
@@ -452,8 +511,11 @@ def main(argv: list[str] | None = None) -> int:
             for name in _names(args.tasks):
                 r = teleop_success(name, range(args.seeds))
                 rows.append(r)
-                print(f"{name}: {r['successes']}/{r['episodes']} successes, mean length "
-                      f"{r['mean_length']}, failed seeds {r['failed_seeds']} ({r['seconds']:.0f} s)", flush=True)
+                print(
+                    f"{name}: {r['successes']}/{r['episodes']} successes, mean length "
+                    f"{r['mean_length']}, failed seeds {r['failed_seeds']} ({r['seconds']:.0f} s)",
+                    flush=True,
+                )
             print(_table(rows))
             if args.json:
                 args.json.write_text(json.dumps(rows, indent=1))

@@ -24,7 +24,7 @@ Success over seeds 0..49 (``python -m ppod_ros.envs.scripted`` re-measures it):
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
@@ -92,8 +92,7 @@ def reacher_ik(env: gym.Env, obs: np.ndarray) -> np.ndarray:
     gamma = math.atan2(o[8], o[7])
     theta_dot, gamma_dot = 10.0 * o[6], 10.0 * o[9]
     ts, gs = reacher_ik_angles(o[0], o[1], theta, gamma)
-    a = [REACHER_KP * _wrap(ts - theta) - REACHER_KD * theta_dot,
-         REACHER_KP * (gs - gamma) - REACHER_KD * gamma_dot]
+    a = [REACHER_KP * _wrap(ts - theta) - REACHER_KD * theta_dot, REACHER_KP * (gs - gamma) - REACHER_KD * gamma_dot]
     return np.clip(np.asarray(a, dtype=np.float32), -1.0, 1.0)
 
 
@@ -122,8 +121,14 @@ def _action_row(action) -> np.ndarray:
     return np.atleast_1d(np.asarray(action, dtype=np.float64)).reshape(-1)
 
 
-def record_episode(env: gym.Env, controller: Controller, seed: int, task: str,
-                   max_steps: int = 100_000, reset_options: dict | None = None) -> Episode:
+def record_episode(
+    env: gym.Env,
+    controller: Controller,
+    seed: int,
+    task: str,
+    max_steps: int = 100_000,
+    reset_options: dict | None = None,
+) -> Episode:
     """Run one episode of ``env`` from ``reset(seed=seed, options=reset_options)``.
 
     Fills :class:`~ppod_ros.core.episode.Episode` as its docstring says: ``obs`` (T+1, ...) in the
@@ -160,14 +165,19 @@ def record_episode(env: gym.Env, controller: Controller, seed: int, task: str,
         truncated=np.asarray(truncs, dtype=bool),
         logps=np.zeros(T, dtype=np.float64),
         values=np.full(T + 1, np.nan, dtype=np.float64),
-        meta={"task": task, "seed": int(seed), "success": success, "return": ret,
-              "length": T, "source": "scripted"},
+        meta={"task": task, "seed": int(seed), "success": success, "return": ret, "length": T, "source": "scripted"},
     )
 
 
-def make_demos(env_id: str, controller: Controller | None = None, n: int = 1, seed0: int = 0,
-               max_tries: int | None = None, reset_options: dict | None = None,
-               **make_kwargs) -> list[Episode]:
+def make_demos(
+    env_id: str,
+    controller: Controller | None = None,
+    n: int = 1,
+    seed0: int = 0,
+    max_tries: int | None = None,
+    reset_options: dict | None = None,
+    **make_kwargs,
+) -> list[Episode]:
     """``n`` successful scripted episodes of ``env_id``, from seeds ``seed0, seed0+1, ...``.
 
     ``reset_options`` go to every ``reset`` (e.g. ``{"start": 0}`` for a Corridor demo that
@@ -193,8 +203,7 @@ def make_demos(env_id: str, controller: Controller | None = None, n: int = 1, se
         for k in range(max_tries):
             if len(demos) == n:
                 break
-            ep = record_episode(env, controller, seed0 + k, env_id,
-                                reset_options=reset_options)
+            ep = record_episode(env, controller, seed0 + k, env_id, reset_options=reset_options)
             if ep.success:
                 demos.append(ep)
     finally:
@@ -210,9 +219,11 @@ def _measure(n_seeds: int = 50) -> None:  # pragma: no cover - a report, not a t
         eps = [record_episode(env, controller, s, env_id) for s in range(n_seeds)]
         env.close()
         ok = [e for e in eps if e.success]
-        print(f"{env_id:32s} success {len(ok)}/{n_seeds}  mean length "
-              f"{np.mean([len(e) for e in eps]):6.1f}  mean return {np.mean([e.ret for e in eps]):7.2f}"
-              f"  failed seeds {[e.meta['seed'] for e in eps if not e.success]}")
+        print(
+            f"{env_id:32s} success {len(ok)}/{n_seeds}  mean length "
+            f"{np.mean([len(e) for e in eps]):6.1f}  mean return {np.mean([e.ret for e in eps]):7.2f}"
+            f"  failed seeds {[e.meta['seed'] for e in eps if not e.success]}"
+        )
 
 
 if __name__ == "__main__":  # pragma: no cover

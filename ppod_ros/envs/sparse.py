@@ -172,8 +172,7 @@ class SparseReacher(gym.Env):
         p.setPhysicsEngineParameter(fixedTimeStep=_TIMESTEP, numSolverIterations=5, numSubSteps=1)
         bodies = p.loadMJCF(
             os.path.join(pybullet_data.getDataPath(), "mjcf", "reacher.xml"),
-            flags=pybullet.URDF_USE_SELF_COLLISION
-            | pybullet.URDF_USE_SELF_COLLISION_EXCLUDE_ALL_PARENTS,
+            flags=pybullet.URDF_USE_SELF_COLLISION | pybullet.URDF_USE_SELF_COLLISION_EXCLUDE_ALL_PARENTS,
         )
         self._joints: dict[str, tuple[int, int]] = {}
         self._links: dict[str, tuple[int, int]] = {}
@@ -238,9 +237,18 @@ class SparseReacher(gym.Env):
         ty, _ = self._joint_state("target_y")
         to_target = self.fingertip() - self.target()
         return np.array(
-            [tx, ty, to_target[0], to_target[1],
-             math.cos(theta), math.sin(theta), 0.1 * theta_dot,
-             math.cos(gamma), math.sin(gamma), 0.1 * gamma_dot],
+            [
+                tx,
+                ty,
+                to_target[0],
+                to_target[1],
+                math.cos(theta),
+                math.sin(theta),
+                0.1 * theta_dot,
+                math.cos(gamma),
+                math.sin(gamma),
+                0.1 * gamma_dot,
+            ],
             dtype=np.float32,
         )
 
@@ -283,11 +291,11 @@ class SparseReacher(gym.Env):
         if self.render_mode != "rgb_array":
             return None
         p = self._p
-        view = p.computeViewMatrix(cameraEyePosition=[0, -0.25, 0.45],
-                                   cameraTargetPosition=[0, 0, 0], cameraUpVector=[0, 0, 1])
+        view = p.computeViewMatrix(
+            cameraEyePosition=[0, -0.25, 0.45], cameraTargetPosition=[0, 0, 0], cameraUpVector=[0, 0, 1]
+        )
         proj = p.computeProjectionMatrixFOV(fov=60, aspect=1.0, nearVal=0.01, farVal=2.0)
-        _, _, rgba, _, _ = p.getCameraImage(128, 128, view, proj,
-                                            renderer=self._pb.ER_TINY_RENDERER)
+        _, _, rgba, _, _ = p.getCameraImage(128, 128, view, proj, renderer=self._pb.ER_TINY_RENDERER)
         return np.asarray(rgba, dtype=np.uint8).reshape(128, 128, 4)[..., :3].copy()
 
     def close(self):

@@ -59,8 +59,9 @@ _MOVE_SPEED_SIGN = (0.0, 1.0, -1.0)
 _TURN_SIGN = (0.0, -1.0, 1.0)  # right = clockwise = negative angular.z
 
 
-def twist_to_action(linear_x: float, angular_z: float, deadband_linear: float = DEADBAND,
-                    deadband_angular: float = DEADBAND) -> int:
+def twist_to_action(
+    linear_x: float, angular_z: float, deadband_linear: float = DEADBAND, deadband_angular: float = DEADBAND
+) -> int:
     """``geometry_msgs/Twist`` ``(linear.x, angular.z)`` -> arena action index (see module doc)."""
     lx, az = float(linear_x), float(angular_z)
     if not (math.isfinite(lx) and math.isfinite(az)):
@@ -70,8 +71,12 @@ def twist_to_action(linear_x: float, angular_z: float, deadband_linear: float = 
     return 3 * move + turn
 
 
-def action_to_twist(action: int, forward_speed: float = FORWARD_SPEED, backward_speed: float = BACKWARD_SPEED,
-                    turn_rate: float = TURN_RATE) -> tuple[float, float]:
+def action_to_twist(
+    action: int,
+    forward_speed: float = FORWARD_SPEED,
+    backward_speed: float = BACKWARD_SPEED,
+    turn_rate: float = TURN_RATE,
+) -> tuple[float, float]:
     """Arena action index -> ``(linear.x, angular.z)`` at the robot's speeds (inverse of
     :func:`twist_to_action`)."""
     move, turn = divmod(int(action), 3)
@@ -197,7 +202,7 @@ class ArenaTeleop:
         self.reset()
 
     @classmethod
-    def for_env(cls, env) -> "ArenaTeleop":
+    def for_env(cls, env) -> ArenaTeleop:
         base = getattr(env, "unwrapped", env)
         op = cls(base.task, base.reduced, arena=base.arena)
         op.step_len = base.arena.agent.forward_speed * base.frame_skip / 30.0
@@ -284,7 +289,7 @@ class ArenaTeleop:
         """Box positions (x, y) where the boxes will come to rest (sliding ones included)."""
         boxes = np.array(info["box_pos"], dtype=float)[:, :2]
         vel = np.asarray(info.get("box_vel", np.zeros((len(boxes), 3))))[:, :2]
-        return boxes + np.sign(vel) * vel ** 2 / (2 * self.mu_g)
+        return boxes + np.sign(vel) * vel**2 / (2 * self.mu_g)
 
     def _obstacles(self, info, skip_box=None, margin=None) -> list[tuple[float, float, float, float]]:
         sp = self.arena
@@ -359,8 +364,11 @@ class ArenaTeleop:
         """Navigate to ``goal`` avoiding obstacles; returns (action, arrived)."""
         goal = (float(goal[0]), float(goal[1]))
         boxes = self._rest_boxes(info)
-        moved = self.plan_boxes is None or boxes.shape != self.plan_boxes.shape or \
-            float(np.abs(boxes - self.plan_boxes).max()) > 0.25 * self.unit
+        moved = (
+            self.plan_boxes is None
+            or boxes.shape != self.plan_boxes.shape
+            or float(np.abs(boxes - self.plan_boxes).max()) > 0.25 * self.unit
+        )
         if self.path_goal is None or math.dist(self.path_goal, goal) > 0.2 or not self.path or moved:
             self.path = self._plan(info, goal, skip_box)
             self.path_goal = goal
@@ -423,8 +431,12 @@ class ArenaTeleop:
         if self.backoff > 0:
             self.backoff -= 1
             return 3 * 2
-        if self.last_pos is not None and self.phase in ("goto_push", "goto_ramp") and \
-                np.linalg.norm(pos[:2] - self.last_pos[:2]) < 0.01 and self._last_move == 1:
+        if (
+            self.last_pos is not None
+            and self.phase in ("goto_push", "goto_ramp")
+            and np.linalg.norm(pos[:2] - self.last_pos[:2]) < 0.01
+            and self._last_move == 1
+        ):
             self.stuck += 1
             if self.stuck > 6:
                 self.stuck = 0
@@ -495,8 +507,11 @@ class ArenaTeleop:
         if self.phase == "goto_push":
             behind = (b[axis] - d * (bh + ag.half_length)) * d - pos[axis] * d  # robot front to face
             lat = pos[1 - axis] - b[1 - axis]
-            if abs(lat) < 0.5 * (bh - ag.half_width) and 0.1 * self.unit < behind < 2.0 * self.unit \
-                    and self._on_floor(info):
+            if (
+                abs(lat) < 0.5 * (bh - ag.half_width)
+                and 0.1 * self.unit < behind < 2.0 * self.unit
+                and self._on_floor(info)
+            ):
                 self._set("align_push")
             else:
                 a, arrived = self._goto(info, q, skip_box=None)
@@ -523,8 +538,7 @@ class ArenaTeleop:
             v_a = max(float(np.dot(info["agent_vel"][:2], self._axis_vec(axis, d))), 0.0)
             tgt = job.target * d
             margin = 0.3 * (job.hi - job.lo)
-            pred_coast, pred_push, ok_far = self._push_predictions(s * d, v_b, v_a, contact_gap,
-                                                                   tgt - margin)
+            pred_coast, pred_push, ok_far = self._push_predictions(s * d, v_b, v_a, contact_gap, tgt - margin)
             # steer back onto the push line while pushing
             desired = push_yaw - max(-0.35, min(0.35, 0.6 * lat * d * (1 if axis == 0 else -1)))
             turn = self._turn_to(yaw, desired)
@@ -632,8 +646,11 @@ class ArenaTeleop:
                 self._set("cross")  # already up there
                 return self._ramp_and_cross(info)
             ahead = pos[0] - sp.ramp.x1 - sp.agent.half_length
-            if not (0.1 * self.unit < ahead < 2.0 * self.unit and abs(pos[1] - self._cross_y) < 0.25 * (hi - lo)
-                    and self._on_floor(info)):
+            if not (
+                0.1 * self.unit < ahead < 2.0 * self.unit
+                and abs(pos[1] - self._cross_y) < 0.25 * (hi - lo)
+                and self._on_floor(info)
+            ):
                 a, arrived = self._goto(info, foot)
                 if not arrived:
                     return a

@@ -17,8 +17,7 @@ from gymnasium import spaces
 __all__ = ["Corridor", "MemoryCue", "corridor_random_success_probability"]
 
 
-def corridor_random_success_probability(length: int, n_actions: int, max_steps: int,
-                                        n_start: int) -> float:
+def corridor_random_success_probability(length: int, n_actions: int, max_steps: int, n_start: int) -> float:
     """Exact probability that a uniformly random policy solves :class:`Corridor` in one episode.
 
     Dynamic programme over (cell, steps used): every action is correct with probability
@@ -81,8 +80,15 @@ class Corridor(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, length: int = 12, n_actions: int = 4, n_start: int = 3,
-                 max_steps: int | None = None, layout_seed: int = 0, noise_dims: int = 0):
+    def __init__(
+        self,
+        length: int = 12,
+        n_actions: int = 4,
+        n_start: int = 3,
+        max_steps: int | None = None,
+        layout_seed: int = 0,
+        noise_dims: int = 0,
+    ):
         if length < 2 or n_actions < 2 or not 1 <= n_start <= length:
             raise ValueError("need length >= 2, n_actions >= 2, 1 <= n_start <= length")
         self.length = int(length)
@@ -91,8 +97,7 @@ class Corridor(gym.Env):
         self.max_steps = int(max_steps) if max_steps is not None else 3 * self.length
         self.layout_seed = int(layout_seed)
         self.noise_dims = int(noise_dims)
-        self.layout = np.random.default_rng(self.layout_seed).integers(
-            0, self.n_actions, size=self.length)
+        self.layout = np.random.default_rng(self.layout_seed).integers(0, self.n_actions, size=self.length)
         self.action_space = spaces.Discrete(self.n_actions)
         lo = np.concatenate([np.zeros(self.length), -np.ones(self.noise_dims)]).astype(np.float32)
         hi = np.ones(self.length + self.noise_dims, dtype=np.float32)
@@ -101,8 +106,7 @@ class Corridor(gym.Env):
         self._t = 0
 
     def random_success_probability(self) -> float:
-        return corridor_random_success_probability(self.length, self.n_actions, self.max_steps,
-                                                   self.n_start)
+        return corridor_random_success_probability(self.length, self.n_actions, self.max_steps, self.n_start)
 
     def correct_action(self, cell: int | None = None) -> int:
         """The action that advances from ``cell`` (default: the current cell)."""
@@ -113,7 +117,7 @@ class Corridor(gym.Env):
         if self.cell < self.length:
             obs[self.cell] = 1.0
         if self.noise_dims:
-            obs[self.length:] = self.np_random.uniform(-1.0, 1.0, size=self.noise_dims)
+            obs[self.length :] = self.np_random.uniform(-1.0, 1.0, size=self.noise_dims)
         return obs
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -181,8 +185,7 @@ class MemoryCue(gym.Env):
         self.size = int(size)
         self.action_space = spaces.Discrete(2)
         if obs_mode == "image":
-            self.observation_space = spaces.Box(0, 255, shape=(self.size, self.size, 3),
-                                                dtype=np.uint8)
+            self.observation_space = spaces.Box(0, 255, shape=(self.size, self.size, 3), dtype=np.uint8)
         else:
             self.observation_space = spaces.Box(0.0, 1.0, shape=(3,), dtype=np.float32)
         self.cue = 0
@@ -234,8 +237,11 @@ class MemoryCue(gym.Env):
             self._t += 1
             info["is_success"] = bool(success)
             # the terminal observation: blank
-            obs = (np.zeros(3, dtype=np.float32) if self.obs_mode == "vector"
-                   else np.zeros((self.size, self.size, 3), dtype=np.uint8))
+            obs = (
+                np.zeros(3, dtype=np.float32)
+                if self.obs_mode == "vector"
+                else np.zeros((self.size, self.size, 3), dtype=np.uint8)
+            )
             return obs, (1.0 if success else 0.0), True, False, info
         self._t += 1
         return self._obs(), 0.0, False, False, info

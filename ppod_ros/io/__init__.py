@@ -1,1 +1,1 @@
-"""io"""
+"""Episode files: rosbag2 MCAP bags (:mod:`ppod_ros.io.bags`)."""

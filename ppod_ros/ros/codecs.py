@@ -22,7 +22,8 @@ Every decoder validates and raises :class:`MessageError` with a ``kind`` (``enco
 ``nan``, ``range``, ``key``) and a message that says what was wrong, so a node can log each kind
 once and drop the message.
 
-The observation and the step record of one step travel on two topics; :class:`StepPairer` joins
+The observation and the step record of one step travel on two topics;
+:class:`ppod_ros.core.sessions.pairing.StepPairer` joins
 them by their key ``(episode, t)``, never by arrival order.
 """
 
@@ -31,7 +32,6 @@ from __future__ import annotations
 import array
 import math
 import struct
-from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
@@ -169,14 +169,14 @@ def decode_image_cdr(buf: bytes):
         sec, nsec, ln = struct.unpack_from("<iII", buf, 4)
         off = _pad(12 + ln, 4)
         h, w, ln = struct.unpack_from("<III", buf, 4 + off)
-        enc = bytes(buf[4 + off + 12: 4 + off + 12 + ln - 1]).decode(errors="replace")
+        enc = bytes(buf[4 + off + 12 : 4 + off + 12 + ln - 1]).decode(errors="replace")
         off = off + 12 + ln + 1  # + is_bigendian
         off = _pad(off, 4)
         step, n = struct.unpack_from("<II", buf, 4 + off)
         off += 8
         if 4 + off + n > n_buf:
             raise MessageError("size", f"Image: {n} data bytes announced, {n_buf - 4 - off} left")
-        return sec, nsec, h, w, enc, step, memoryview(buf)[4 + off: 4 + off + n]
+        return sec, nsec, h, w, enc, step, memoryview(buf)[4 + off : 4 + off + n]
     except struct.error as exc:
         raise MessageError("encoding", f"Image: truncated message ({exc})") from None
 
@@ -242,8 +242,10 @@ class ActionSpec:
         if self.discrete:
             x = v[0]
             if x != int(x) or not self.start <= int(x) < self.start + self.n:
-                raise MessageError("range", f"{what}: action {x} outside the discrete range "
-                                            f"{{{self.start}..{self.start + self.n - 1}}}")
+                raise MessageError(
+                    "range",
+                    f"{what}: action {x} outside the discrete range {{{self.start}..{self.start + self.n - 1}}}",
+                )
 
     def check(self, a: np.ndarray, what: str) -> np.ndarray:
         if a.size != self.dim:
@@ -253,8 +255,10 @@ class ActionSpec:
         if self.discrete:
             v = float(a[0])
             if v != int(v) or not self.start <= int(v) < self.start + self.n:
-                raise MessageError("range", f"{what}: action {v} outside the discrete range "
-                                            f"{{{self.start}..{self.start + self.n - 1}}}")
+                raise MessageError(
+                    "range",
+                    f"{what}: action {v} outside the discrete range {{{self.start}..{self.start + self.n - 1}}}",
+                )
         return a
 
 
@@ -285,8 +289,7 @@ class ObsCodec:
             self.topic = "state"
             self.dtype = np.float32
         else:
-            raise TypeError(f"observations must be uint8 (H, W, 3) images or 1-D vectors, got "
-                            f"{dtype} {self.shape}")
+            raise TypeError(f"observations must be uint8 (H, W, 3) images or 1-D vectors, got {dtype} {self.shape}")
 
     @classmethod
     def from_space(cls, space) -> ObsCodec:
@@ -349,8 +352,15 @@ def decode_image(msg, shape: tuple[int, ...] | None = None) -> tuple[int, int, n
     if isinstance(msg, (bytes, bytearray, memoryview)):
         sec, nsec, h, w, enc, step, data = decode_image_cdr(msg)
     else:
-        sec, nsec, h, w, enc, step, data = (msg.header.stamp.sec, msg.header.stamp.nanosec, msg.height,
-                                            msg.width, msg.encoding, msg.step, msg.data)
+        sec, nsec, h, w, enc, step, data = (
+            msg.header.stamp.sec,
+            msg.header.stamp.nanosec,
+            msg.height,
+            msg.width,
+            msg.encoding,
+            msg.step,
+            msg.data,
+        )
     if enc != IMAGE_ENCODING:
         raise MessageError("encoding", f"image: encoding '{enc}', expected '{IMAGE_ENCODING}'")
     h, w = int(h), int(w)
@@ -407,7 +417,7 @@ def _finite(values) -> bool:
 
 def decode_step(msg, action_spec: ActionSpec | None = None) -> StepMsg:
     """Decode and validate a ``step`` record; the returned :class:`StepMsg` has ``obs=None``
-    (:class:`StepPairer` joins it with its observation).
+    (:class:`ppod_ros.core.sessions.pairing.StepPairer` joins it with its observation).
 
     Same layout and checks as :func:`wire.decode_step` plus finiteness, the t = 0 rules and the
     action space; done on Python floats (a step record is a handful of numbers: numpy per-call
@@ -423,8 +433,9 @@ def decode_step(msg, action_spec: ActionSpec | None = None) -> StepMsg:
     act = v[STEP_HEADER:]
     if t == 0:
         if act:
-            raise MessageError("size", f"step ({uid}, 0): the first step of an episode carries no "
-                                       f"action, got {len(act)} values")
+            raise MessageError(
+                "size", f"step ({uid}, 0): the first step of an episode carries no action, got {len(act)} values"
+            )
         if term or trunc:
             raise MessageError("range", f"step ({uid}, 0): an episode cannot end at t = 0")
         action = None
@@ -436,8 +447,16 @@ def decode_step(msg, action_spec: ActionSpec | None = None) -> StepMsg:
         elif not _finite(act):
             raise MessageError("nan", f"step ({uid}, {t}): action {act} is not finite")
         action = np.array(act, dtype=np.float64)
-    return StepMsg(episode=uid, t=t, obs=None, reward=reward, terminated=term == 1.0,
-                   truncated=trunc == 1.0, action=action, logp=logp)
+    return StepMsg(
+        episode=uid,
+        t=t,
+        obs=None,
+        reward=reward,
+        terminated=term == 1.0,
+        truncated=trunc == 1.0,
+        action=action,
+        logp=logp,
+    )
 
 
 # --- action ---------------------------------------------------------------------------------
@@ -466,57 +485,6 @@ def decode_action(msg, action_spec: ActionSpec | None = None) -> ActionMsg:
     elif not _finite(act):
         raise MessageError("nan", f"action ({uid}, {t}): action {act} is not finite")
     return ActionMsg(episode=uid, t=t, action=np.array(act, dtype=np.float64), logp=logp, value=value)
-
-
-# --- pairing --------------------------------------------------------------------------------
-class StepPairer:
-    """Joins observations and step records of the slots by ``(episode, t)``.
-
-    ``add_obs`` / ``add_record`` return the complete :class:`StepMsg` once both halves of a key
-    are in, else ``None``. Unmatched halves are kept per slot up to ``max_pending`` keys (oldest
-    dropped first: a half whose partner never comes, e.g. from a source that died).
-    """
-
-    def __init__(self, max_pending: int = 8):
-        self.max_pending = max_pending
-        self._obs: dict[int, OrderedDict] = {}
-        self._rec: dict[int, OrderedDict] = {}
-        self.dropped = 0
-
-    def _put(self, table: dict, slot: int, key, value) -> None:
-        d = table.setdefault(slot, OrderedDict())
-        d[key] = value
-        while len(d) > self.max_pending:
-            d.popitem(last=False)
-            self.dropped += 1
-
-    def add_obs(self, slot: int, uid: int, t: int, obs: np.ndarray) -> StepMsg | None:
-        rec = self._rec[slot].pop((uid, t), None) if slot in self._rec else None
-        if rec is None:
-            self._put(self._obs, slot, (uid, t), obs)
-            return None
-        rec.obs = obs
-        return rec
-
-    def add_record(self, slot: int, rec: StepMsg) -> StepMsg | None:
-        """``rec``: a decoded step record (``obs=None``)."""
-        obs = self._obs[slot].pop(rec.key, None) if slot in self._obs else None
-        if obs is None:
-            self._put(self._rec, slot, rec.key, rec)
-            return None
-        rec.obs = obs
-        return rec
-
-    def clear(self, slot: int | None = None) -> None:
-        if slot is None:
-            self._obs.clear()
-            self._rec.clear()
-        else:
-            self._obs.pop(slot, None)
-            self._rec.pop(slot, None)
-
-    def pending(self, slot: int) -> int:
-        return len(self._obs.get(slot, ())) + len(self._rec.get(slot, ()))
 
 
 def encode_step_pair(codec: ObsCodec, step: StepMsg, raw: bool = False):

@@ -39,20 +39,31 @@ QOS_DESCRIPTIONS = {
 
 def qos(kind: str):
     """The rclpy ``QoSProfile`` for one of the kinds in :data:`QOS_DESCRIPTIONS`."""
-    from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
-                           qos_profile_sensor_data)
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
     if kind == "training":
-        return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
-                          depth=TRAINING_DEPTH, durability=DurabilityPolicy.VOLATILE)
+        return QoSProfile(
+            reliability=ReliabilityPolicy.RELIABLE,
+            history=HistoryPolicy.KEEP_LAST,
+            depth=TRAINING_DEPTH,
+            durability=DurabilityPolicy.VOLATILE,
+        )
     if kind == "preview":
         return qos_profile_sensor_data
     if kind == "teleop":
-        return QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT, history=HistoryPolicy.KEEP_LAST,
-                          depth=1, durability=DurabilityPolicy.VOLATILE)
+        return QoSProfile(
+            reliability=ReliabilityPolicy.BEST_EFFORT,
+            history=HistoryPolicy.KEEP_LAST,
+            depth=1,
+            durability=DurabilityPolicy.VOLATILE,
+        )
     if kind == "diagnostics":
-        return QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST,
-                          depth=10, durability=DurabilityPolicy.VOLATILE)
+        return QoSProfile(
+            reliability=ReliabilityPolicy.RELIABLE,
+            history=HistoryPolicy.KEEP_LAST,
+            depth=10,
+            durability=DurabilityPolicy.VOLATILE,
+        )
     raise KeyError(f"unknown QoS kind '{kind}' (known: {', '.join(QOS_DESCRIPTIONS)})")
 
 
@@ -71,6 +82,27 @@ def quiet_events(kind: str):
     if kind == "pub":
         return PublisherEventCallbacks(use_default_callbacks=False)
     return SubscriptionEventCallbacks(use_default_callbacks=False)
+
+
+def training_publisher(node, msg_type, prefix: str, slot: int, key: str):
+    """A per-slot training publisher: relative topic ``<prefix><slot>/<key>``, reliable QoS, no
+    default event handlers."""
+    return node.create_publisher(
+        msg_type, slot_topic(prefix, slot, key), qos("training"), event_callbacks=quiet_events("pub")
+    )
+
+
+def training_subscription(node, msg_type, prefix: str, slot: int, key: str, callback):
+    """A per-slot training subscription delivering serialized messages (the codecs decode the
+    bytes; rclpy's own deserialization was the hot spot), reliable QoS, no default event handlers."""
+    return node.create_subscription(
+        msg_type,
+        slot_topic(prefix, slot, key),
+        callback,
+        qos("training"),
+        event_callbacks=quiet_events("sub"),
+        raw=True,
+    )
 
 
 # --- the table ------------------------------------------------------------------------------
@@ -104,53 +136,99 @@ class ServiceSpec:
         return not self.name.startswith("/")
 
 
-TOPICS: dict[str, TopicSpec] = {t.key: t for t in (
-    TopicSpec(
-        "image", "camera/image_raw", "sensor_msgs/msg/Image", "training",
-        ("sim_node", "replay_node"), ("learner_node", "replay_node", "`ppod demos record`"),
-        "observation s_t of camera tasks",
-        "`rgb8`, H x W x 3, `header.stamp.sec` = episode uid, `header.stamp.nanosec` = t, "
-        "`header.frame_id` = `camera`"),
-    TopicSpec(
-        "state", "state", "std_msgs/msg/Float64MultiArray", "training",
-        ("sim_node", "replay_node"), ("learner_node", "replay_node", "`ppod demos record`"),
-        "observation s_t of vector-state tasks",
-        "`data` = [episode_uid, t, obs_0, ..., obs_{D-1}], empty layout"),
-    TopicSpec(
-        "step", "step", "std_msgs/msg/Float64MultiArray", "training",
-        ("sim_node", "replay_node"), ("learner_node", "replay_node", "`ppod demos record`"),
-        "step record of s_t: what led there",
-        "`data` = [episode_uid, t, reward r_t, terminated, truncated, behaviour_logp, "
-        "a_{t-1}...]; flags 0/1; no action values at t = 0; replays report logp 0"),
-    TopicSpec(
-        "action", "action", "std_msgs/msg/Float64MultiArray", "training",
-        ("learner_node",), ("sim_node", "replay_node"),
-        "the learner's answer to step (episode, t)",
-        "`data` = [episode_uid, t, logp, value V(s_t), a_t...]; discrete: one value, the index"),
-    TopicSpec(
-        "cmd_vel", "cmd_vel", "geometry_msgs/msg/Twist", "teleop",
-        ("`ppod demos record`", "any tele-operator"), ("sim_node",),
-        "tele-op velocity command (sim_node mode `realtime`)",
-        "`linear.x` forward/backward, `angular.z` left (+) / right (-), "
-        "mapped by `ppod_ros.envs.teleop.twist_to_action`"),
-    TopicSpec(
-        "preview", "camera/preview", "sensor_msgs/msg/Image", "preview",
-        ("sim_node",), ("viewers",),
-        "throttled camera preview for humans (sim_node `preview_hz` > 0)",
-        "`rgb8`, same stamp convention as `camera/image_raw`"),
-    TopicSpec(
-        "diagnostics", "/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", "diagnostics",
-        ("learner_node", "replay_node", "sim_node"), ("monitors",),
-        "training statistics (rho, phi, sizes of D_R and D_V, success rate, fps, losses, per-slot sources)",
-        "one `DiagnosticStatus` per node (`name` = `ppod/<node>`), values as key/value strings"),
-)}
+TOPICS: dict[str, TopicSpec] = {
+    t.key: t
+    for t in (
+        TopicSpec(
+            "image",
+            "camera/image_raw",
+            "sensor_msgs/msg/Image",
+            "training",
+            ("sim_node", "replay_node"),
+            ("learner_node", "replay_node", "`ppod demos record`"),
+            "observation s_t of camera tasks",
+            "`rgb8`, H x W x 3, `header.stamp.sec` = episode uid, `header.stamp.nanosec` = t, "
+            "`header.frame_id` = `camera`",
+        ),
+        TopicSpec(
+            "state",
+            "state",
+            "std_msgs/msg/Float64MultiArray",
+            "training",
+            ("sim_node", "replay_node"),
+            ("learner_node", "replay_node", "`ppod demos record`"),
+            "observation s_t of vector-state tasks",
+            "`data` = [episode_uid, t, obs_0, ..., obs_{D-1}], empty layout",
+        ),
+        TopicSpec(
+            "step",
+            "step",
+            "std_msgs/msg/Float64MultiArray",
+            "training",
+            ("sim_node", "replay_node"),
+            ("learner_node", "replay_node", "`ppod demos record`"),
+            "step record of s_t: what led there",
+            "`data` = [episode_uid, t, reward r_t, terminated, truncated, behaviour_logp, "
+            "a_{t-1}...]; flags 0/1; no action values at t = 0; replays report logp 0",
+        ),
+        TopicSpec(
+            "action",
+            "action",
+            "std_msgs/msg/Float64MultiArray",
+            "training",
+            ("learner_node",),
+            ("sim_node", "replay_node"),
+            "the learner's answer to step (episode, t)",
+            "`data` = [episode_uid, t, logp, value V(s_t), a_t...]; discrete: one value, the index",
+        ),
+        TopicSpec(
+            "cmd_vel",
+            "cmd_vel",
+            "geometry_msgs/msg/Twist",
+            "teleop",
+            ("`ppod demos record`", "any tele-operator"),
+            ("sim_node",),
+            "tele-op velocity command (sim_node mode `realtime`)",
+            "`linear.x` forward/backward, `angular.z` left (+) / right (-), "
+            "mapped by `ppod_ros.envs.teleop.twist_to_action`",
+        ),
+        TopicSpec(
+            "preview",
+            "camera/preview",
+            "sensor_msgs/msg/Image",
+            "preview",
+            ("sim_node",),
+            ("viewers",),
+            "throttled camera preview for humans (sim_node `preview_hz` > 0)",
+            "`rgb8`, same stamp convention as `camera/image_raw`",
+        ),
+        TopicSpec(
+            "diagnostics",
+            "/diagnostics",
+            "diagnostic_msgs/msg/DiagnosticArray",
+            "diagnostics",
+            ("learner_node", "replay_node", "sim_node"),
+            ("monitors",),
+            "training statistics (rho, phi, sizes of D_R and D_V, success rate, fps, losses, per-slot sources)",
+            "one `DiagnosticStatus` per node (`name` = `ppod/<node>`), values as key/value strings",
+        ),
+    )
+}
 
-SERVICES: dict[str, ServiceSpec] = {s.key: s for s in (
-    ServiceSpec(
-        "reset", "reset", "std_srvs/srv/Trigger", ("sim_node",), ("replay_node", "`ppod demos record`"),
-        "start a live episode in the slot (reset the env, publish s_0); `message` = the episode "
-        "uid, `success` false if the slot cannot start one"),
-)}
+SERVICES: dict[str, ServiceSpec] = {
+    s.key: s
+    for s in (
+        ServiceSpec(
+            "reset",
+            "reset",
+            "std_srvs/srv/Trigger",
+            ("sim_node",),
+            ("replay_node", "`ppod demos record`"),
+            "start a live episode in the slot (reset the env, publish s_0); `message` = the episode "
+            "uid, `success` false if the slot cannot start one",
+        ),
+    )
+}
 
 OBS_TOPIC = {"image": TOPICS["image"], "state": TOPICS["state"]}
 
@@ -201,12 +279,14 @@ def markdown() -> str:
         name = t.name if not t.per_slot else f"`<slot>/{t.name}`"
         name = name if name.startswith("`") else f"`{name}`"
         content = t.description + (f": {t.encoding}" if t.encoding else "")
-        lines.append(f"| {name} | `{t.type}` | {t.qos} | {', '.join(t.publishers)} | "
-                     f"{', '.join(t.subscribers)} | {content} |")
+        lines.append(
+            f"| {name} | `{t.type}` | {t.qos} | {', '.join(t.publishers)} | {', '.join(t.subscribers)} | {content} |"
+        )
     lines += ["", "| service | type | server | client | does |", "|---|---|---|---|---|"]
     for s in SERVICES.values():
-        lines.append(f"| `<slot>/{s.name}` | `{s.type}` | {', '.join(s.servers)} | "
-                     f"{', '.join(s.clients)} | {s.description} |")
+        lines.append(
+            f"| `<slot>/{s.name}` | `{s.type}` | {', '.join(s.servers)} | {', '.join(s.clients)} | {s.description} |"
+        )
     lines += ["", "| QoS | profile |", "|---|---|"]
     used = {t.qos for t in TOPICS.values()}
     for k, d in QOS_DESCRIPTIONS.items():
@@ -224,7 +304,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.markdown:
             print(markdown())
         if args.parameters:
-            from ppod_ros.ros.environment import parameters_markdown
+            from ppod_ros.ros.params import parameters_markdown
 
             print(("\n" if args.markdown else "") + parameters_markdown())
     else:

@@ -24,8 +24,11 @@ Who drives (``--teleop``):
   silently recorded.
 * ``none``: any other ``cmd_vel`` publisher (a joystick node, a script).
 
-:class:`DemoWriter` is the transport-free part (step messages in, bags out); :class:`CaptureNode`
-is the rclpy adapter.
+The transport-free part lives in :mod:`ppod_ros.core.sessions.capture`: :class:`DemoWriter` (step
+messages in, bags out) and :class:`CaptureSession` (the reset/record/pause state machine, the
+keyboard map, the timeouts and the final report). :class:`CaptureNode` is the thin rclpy adapter:
+it decodes and pairs the slot's messages, hands them to the session, and carries out what the
+session asks (publish on ``cmd_vel``, call ``reset``, log).
 """
 
 from __future__ import annotations
@@ -33,78 +36,18 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ppod_ros.core.episode import Episode, EpisodeRecorder, write_episode
 from ppod_ros.core.protocol import StepMsg
+from ppod_ros.core.sessions.capture import KEY_BINDINGS, CaptureSession, DemoWriter, key_to_twist
+from ppod_ros.core.sessions.pairing import StepPairer
+
+if TYPE_CHECKING:
+    from ppod_ros.core.config import Config
 
 __all__ = ["DemoWriter", "KEY_BINDINGS", "key_to_twist", "ShadowTeleop", "CaptureNode", "main"]
-
-
-class DemoWriter:
-    """Builds episodes from one slot's :class:`StepMsg` stream and writes the ones to keep.
-
-    ``on_step(msg)`` returns ``(episode, path)`` when an episode ends (``path`` is None for a
-    failure that is not kept), else None. Episodes get ``meta`` (``task``, ``source`` ``teleop`` by
-    default), their uid, length, return and ``success = return > success_threshold``.
-    """
-
-    def __init__(self, out_dir: str | Path, task: str, *, keep_failures: bool = False,
-                 success_threshold: float = 0.0, meta: dict | None = None, stem: str = "demo"):
-        self.out_dir = Path(out_dir)
-        self.keep_failures = keep_failures
-        self.stem = stem
-        self.recorder = EpisodeRecorder({"task": task, "source": "teleop", **(meta or {})},
-                                        wait_for_value=False, success_threshold=success_threshold)
-        self.kept: list[Path] = []
-        self.finished = 0
-        self.successes = 0
-
-    def next_path(self) -> Path:
-        i = 0
-        while (p := self.out_dir / f"{self.stem}_{i:03d}.mcap").exists():
-            i += 1
-        return p
-
-    def on_step(self, msg: StepMsg) -> tuple[Episode, Path | None] | None:
-        ep = self.recorder.on_step(msg)
-        if ep is None:
-            return None
-        self.finished += 1
-        self.successes += int(ep.success)
-        if not (ep.success or self.keep_failures):
-            return ep, None
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        path = self.next_path()
-        write_episode(path, ep)
-        self.kept.append(path)
-        return ep, path
-
-    def abort(self) -> None:
-        """Drop the partial episode (a new one is about to start, or the recorder stops)."""
-        self.recorder.abort()
-
-
-# --- keyboard ----------------------------------------------------------------------------------
-# teleop_twist_keyboard's layout: key -> (linear.x sign, angular.z sign)
-KEY_BINDINGS: dict[str, tuple[int, int]] = {
-    "i": (1, 0), "o": (1, -1), "u": (1, 1),
-    "j": (0, 1), "l": (0, -1), "k": (0, 0), " ": (0, 0),
-    ",": (-1, 0), ".": (-1, 1), "m": (-1, -1),
-}
-
-
-def key_to_twist(key: str, speed: float = 1.0, turn: float = 1.0) -> tuple[float, float] | None:
-    """``(linear.x, angular.z)`` for a key of :data:`KEY_BINDINGS`, None for any other key.
-
-    Backing up while turning follows teleop_twist_keyboard: ``.`` is backward with a positive
-    angular.z, ``m`` with a negative one.
-    """
-    b = KEY_BINDINGS.get(key.lower() if len(key) == 1 else key)
-    if b is None:
-        return None
-    return b[0] * float(speed), b[1] * float(turn)
 
 
 class _Keyboard:
@@ -149,13 +92,13 @@ class ShadowTeleop:
     shadow and the simulator disagree.
     """
 
-    def __init__(self, cfg: dict, slot: int = 0):
+    def __init__(self, cfg: Config, slot: int = 0):
         from ppod_ros.envs.teleop import ArenaTeleop
-        from ppod_ros.ros.environment import make_env
+        from ppod_ros.experiment import make_env
 
         self.env = make_env(cfg)
         self.op = ArenaTeleop.for_env(self.env.unwrapped)
-        self.seed = int(cfg["seed"]) * 1000 + int(slot)  # sim_node's seeding of slot k
+        self.seed = int(cfg.seed) * 1000 + int(slot)  # sim_node's seeding of slot k
         self._seeded = False
         self.episode_seed: int | None = None  # the reset seed of the current episode, if it had one
         self.info: dict = {}
@@ -182,7 +125,8 @@ class ShadowTeleop:
             raise RuntimeError(
                 f"scripted tele-op: the shadow env's observation differs from the simulator's at {msg.key}. "
                 f"Start the simulator fresh, with the same config and seed (slot seed {self.seed}), "
-                f"before the recorder.")
+                f"before the recorder."
+            )
         if msg.terminated or msg.truncated:
             return None
         return self.op.twist(self.info)
@@ -193,26 +137,40 @@ class ShadowTeleop:
 
 # --- ROS ---------------------------------------------------------------------------------------
 class CaptureNode:
-    """The rclpy side: reset client, paired subscriptions, ``cmd_vel`` publisher, on a
-    :class:`ppod_ros.tools.topic_tools.CliSession` (own context) with a visible node ``demo_recorder``."""
+    """The rclpy side of :class:`CaptureSession`: reset client, paired subscriptions, ``cmd_vel``
+    publisher, on a :class:`ppod_ros.tools.topic_tools.CliSession` (own context) with a visible node
+    ``demo_recorder``. It is the session's :class:`~ppod_ros.core.sessions.capture.CapturePort`;
+    every decision (what to record, when to reset, when to give up) is the session's."""
 
-    def __init__(self, cfg: dict, writer: DemoWriter, *, slot: int = 0, teleop: str = "none",
-                 n: int = 1, domain_id: int | None = None, pause: float = 1.0, log=print,
-                 speed: float = 1.0, turn: float = 1.0):
+    def __init__(
+        self,
+        cfg: Config,
+        writer: DemoWriter,
+        *,
+        slot: int = 0,
+        teleop: str = "none",
+        n: int = 1,
+        domain_id: int | None = None,
+        pause: float = 1.0,
+        log=print,
+        speed: float = 1.0,
+        turn: float = 1.0,
+    ):
+        from ppod_ros.experiment import make_env
         from ppod_ros.ros import codecs as rc
-        from ppod_ros.ros.environment import env_spaces
-        from ppod_ros.tools.topic_tools import CliSession
         from ppod_ros.ros.topics import qos, slot_topic
+        from ppod_ros.tools.topic_tools import CliSession
 
         self.rc = rc
-        self.writer, self.slot, self.n, self.pause, self.log = writer, int(slot), int(n), float(pause), log
-        self.speed, self.turn = float(speed), float(turn)
-        obs_space, action_space = env_spaces(cfg)
-        self.codec = rc.ObsCodec.from_space(obs_space)
-        self.action_spec = rc.ActionSpec.from_space(action_space)
+        self.writer, self.slot, self._log = writer, int(slot), log
+        env = make_env(cfg)  # for its spaces only
+        try:
+            self.codec = rc.ObsCodec.from_space(env.observation_space)
+            self.action_spec = rc.ActionSpec.from_space(env.action_space)
+        finally:
+            env.close()
         self.shadow = ShadowTeleop(cfg, slot) if teleop == "scripted" else None
         self.keyboard = _Keyboard() if teleop == "keyboard" else None
-        self.twist = (0.0, 0.0)
 
         # the ROS defaults (LOCALHOST discovery unless the user set it) apply before rclpy starts
         self.session = CliSession(domain_id, node_name="demo_recorder")
@@ -222,167 +180,91 @@ class CaptureNode:
 
         self.Twist, self.Trigger = Twist, Trigger
         self.node = self.session.node
-        prefix = cfg["ros"]["slot_prefix"]
+        prefix = cfg.ros.slot_prefix
         train_qos = qos("training")
-        self.node.create_subscription(self.codec.msg_type, slot_topic(prefix, slot, self.codec.kind),
-                                      self._on_obs, train_qos, raw=True)
-        self.node.create_subscription(Float64MultiArray, slot_topic(prefix, slot, "step"),
-                                      self._on_record, train_qos, raw=True)
+        self.node.create_subscription(
+            self.codec.msg_type, slot_topic(prefix, slot, self.codec.kind), self._on_obs, train_qos, raw=True
+        )
+        self.node.create_subscription(
+            Float64MultiArray, slot_topic(prefix, slot, "step"), self._on_record, train_qos, raw=True
+        )
         self.cmd_pub = self.node.create_publisher(Twist, slot_topic(prefix, slot, "cmd_vel"), 10)
         self.reset_cli = self.node.create_client(Trigger, slot_topic(prefix, slot, "reset"))
         self.reset_name = self.reset_cli.srv_name
-        self.pairer = rc.StepPairer()
-        self.uid: int | None = None
-        self.last_t = -1
-        self.last_heard = 0.0
-        self.reset_at = 0.0
-        self.stash: list[StepMsg] = []
-        self.state = "waiting_sim"  # -> resetting -> recording -> (pause) -> resetting ...
-        self.next_reset_at = 0.0
-        self.error: str | None = None
-        self.quit = False
-        self.n_dropped, self.last_dropped = 0, ""  # malformed messages
+        self.pairer = StepPairer()
+        self.capture = CaptureSession(
+            writer,
+            self,
+            n=n,
+            pause=pause,
+            slot=self.slot,
+            reset_name=self.reset_name,
+            keys=self.keyboard.keys if self.keyboard is not None else None,
+            shadow=self.shadow,
+            speed=speed,
+            turn=turn,
+        )
 
-    # -- stream --
+    # -- callbacks -> session --
     def _on_obs(self, msg) -> None:
         try:
             uid, t, obs = self.codec.decode(msg)
         except self.rc.MessageError as exc:
-            self._drop(exc.detail)
+            self.capture.on_malformed(exc.detail)
             return
         step = self.pairer.add_obs(self.slot, uid, t, obs)
         if step is not None:
-            self._on_step(step)
+            self.capture.on_step(step, time.monotonic())
 
     def _on_record(self, msg) -> None:
         try:
             rec = self.rc.decode_step(msg, self.action_spec)
         except self.rc.MessageError as exc:
-            self._drop(exc.detail)
+            self.capture.on_malformed(exc.detail)
             return
         step = self.pairer.add_record(self.slot, rec)
         if step is not None:
-            self._on_step(step)
-
-    def _drop(self, detail: str) -> None:
-        self.n_dropped += 1
-        self.last_dropped = detail
-
-    def _on_step(self, step: StepMsg) -> None:
-        if self.state == "resetting":
-            self.stash.append(step)  # the episode's first steps can arrive before the reset's answer
-            return
-        if self.state != "recording" or step.episode != self.uid:
-            return  # another episode (an earlier one re-sent, or not started by this recorder)
-        if step.t <= self.last_t:
-            return  # a re-sent step (a lockstep simulator re-sends an unanswered one): no progress
-        self.last_t = step.t
-        self.last_heard = time.monotonic()
-        if self.shadow is not None:
-            try:
-                twist = self.shadow.on_step(step)
-            except RuntimeError as exc:
-                self.error = str(exc)
-                return
-            if twist is not None:
-                self._publish(twist)
-            if step.t == 0:  # the first episode's seed is known (and checked by the shadow)
-                meta = self.writer.recorder.meta
-                if self.shadow.episode_seed is None:
-                    meta.pop("seed", None)
-                else:
-                    meta["seed"] = self.shadow.episode_seed
-        done = self.writer.on_step(step)
-        if done is None:
-            return
-        ep, path = done
-        kept = len(self.writer.kept)
-        where = f"-> {path}" if path is not None else "not kept (a failure; --keep-failures keeps it)"
-        self.log(f"episode {self.writer.finished}: {len(ep)} steps, return {ep.ret:.3f}, "
-                 f"{'success' if ep.success else 'failure'} {where}  [{kept}/{self.n}]")
-        self._publish((0.0, 0.0))
-        self.twist = (0.0, 0.0)
-        self.state = "pause"
-        self.next_reset_at = time.monotonic() + self.pause
-
-    def _publish(self, twist) -> None:
-        msg = self.Twist()
-        msg.linear.x, msg.angular.z = float(twist[0]), float(twist[1])
-        self.cmd_pub.publish(msg)
-
-    # -- episode starts --
-    def _reset(self) -> None:
-        self.state = "resetting"
-        self.stash = []
-        self.reset_at = time.monotonic()
-        fut = self.reset_cli.call_async(self.Trigger.Request())
-        fut.add_done_callback(self._on_reset_done)
+            self.capture.on_step(step, time.monotonic())
 
     def _on_reset_done(self, fut) -> None:
+        now = time.monotonic()
         try:
             resp = fut.result()
-            self.uid = int(resp.message) if resp.success else None
         except Exception as exc:  # noqa: BLE001
-            self.error = f"reset of slot {self.slot} failed: {exc!r}"
+            self.capture.on_reset_error(exc, now)
             return
-        if self.uid is None:
-            self.error = f"the simulator could not start an episode: {resp.message}"
-            return
-        self.writer.abort()
-        self.state = "recording"
-        self.last_t = -1
-        self.last_heard = time.monotonic()
-        self.log(f"episode {self.writer.finished + 1} started (uid {self.uid})")
-        stashed, self.stash = self.stash, []
-        for step in sorted((m for m in stashed if m.episode == self.uid), key=lambda m: m.t):
-            self._on_step(step)
+        self.capture.on_reset_answer(bool(resp.success), str(resp.message), now)
 
-    def tick(self) -> None:
-        now = time.monotonic()
-        if self.keyboard is not None:
-            for ch in self.keyboard.keys():
-                if ch in ("q", "Q", "\x03"):
-                    self.quit = True
-                tw = key_to_twist(ch, self.speed, self.turn)
-                if tw is not None:
-                    self.twist = tw
-            if self.state == "recording":
-                self._publish(self.twist)
-        if self.state == "waiting_sim" and self.reset_cli.service_is_ready():
-            self._reset()
-        elif self.state == "pause" and now >= self.next_reset_at and len(self.writer.kept) < self.n:
-            self._reset()
+    # -- the session's port --
+    def publish_twist(self, linear: float, angular: float) -> None:
+        msg = self.Twist()
+        msg.linear.x, msg.angular.z = float(linear), float(angular)
+        self.cmd_pub.publish(msg)
 
+    def request_reset(self) -> bool:
+        if not self.reset_cli.service_is_ready():
+            return False
+        self.reset_cli.call_async(self.Trigger.Request()).add_done_callback(self._on_reset_done)
+        return True
+
+    def log(self, text: str) -> None:
+        self._log(text)
+
+    # -- running --
     @property
     def finished(self) -> bool:
-        return len(self.writer.kept) >= self.n or self.quit or self.error is not None
+        return self.capture.finished
 
     def run(self, timeout: float = 0.0) -> int:
-        """Spin until ``n`` episodes are kept (0), an error (1: also ``timeout`` s without a step
-        in a running episode), or ``timeout`` s without the simulator's reset service (2);
-        ``timeout`` 0 waits forever."""
-        t0 = time.monotonic()
-        self.log(f"waiting for {self.reset_name} ...")
-        while not self.finished:
+        """Spin until the session decides: ``n`` episodes kept (0), an error (1: also ``timeout`` s
+        without a step in a running episode or an answer to a reset), or ``timeout`` s without the
+        simulator's reset service (2); ``timeout`` 0 waits forever."""
+        self.capture.start(time.monotonic(), timeout)
+        while True:
             self.session.spin(0.05)
-            self.tick()
-            if timeout > 0 and self.state == "waiting_sim" and time.monotonic() - t0 > timeout:
-                self.log(f"no simulator answers {self.reset_name} after {timeout:.0f} s "
-                         "(is sim_node running with ros.mode realtime, on this ROS_DOMAIN_ID?)")
-                return 2
-            if timeout > 0 and self.state == "recording" and time.monotonic() - self.last_heard > timeout:
-                self.error = (f"no step from the simulator for {timeout:.0f} s in episode {self.uid} "
-                              "(is sim_node in ros.mode realtime?): the partial episode is dropped")
-            if timeout > 0 and self.state == "resetting" and time.monotonic() - self.reset_at > timeout:
-                self.error = f"{self.reset_name} did not answer within {timeout:.0f} s"
-        if self.n_dropped:
-            self.log(f"{self.n_dropped} malformed message(s) dropped, the last: {self.last_dropped}")
-        if self.error is not None:
-            self.log(f"error: {self.error}")
-            return 1
-        if self.quit and self.writer.recorder.active:
-            self.log(f"quit: the partial episode ({self.writer.recorder.t} steps) is dropped")
-        return 0
+            code = self.capture.tick(time.monotonic())
+            if code is not None:
+                return code
 
     def close(self) -> None:
         if self.keyboard is not None:
@@ -399,22 +281,39 @@ KEYBOARD_HELP = """keyboard tele-op (teleop_twist_keyboard layout), the command 
 
 
 def add_record_parser(sub) -> None:
-    rec = sub.add_parser("record", help="capture demonstrations from a realtime sim_node over ROS (tele-op)",
-                         description="Tele-operate a realtime sim_node over ROS and write each episode as a demonstration bag.")
+    rec = sub.add_parser(
+        "record",
+        help="capture demonstrations from a realtime sim_node over ROS (tele-op)",
+        description="Tele-operate a realtime sim_node over ROS and write each episode as a demonstration bag.",
+    )
     rec.add_argument("--config", required=True, help="the task's config file (the simulator's)")
     rec.add_argument("--out", type=Path, required=True, help="folder for the bags (created; existing files are kept)")
     rec.add_argument("--n", type=int, default=1, help="stop after this many kept episodes (default 1)")
-    rec.add_argument("--teleop", choices=("keyboard", "scripted", "none"), default="keyboard",
-                     help="who drives: this terminal, the arena tasks' scripted operator, or another cmd_vel publisher")
+    rec.add_argument(
+        "--teleop",
+        choices=("keyboard", "scripted", "none"),
+        default="keyboard",
+        help="who drives: this terminal, the arena tasks' scripted operator, or another cmd_vel publisher",
+    )
     rec.add_argument("--slot", type=int, default=0, help="env slot to record (default 0)")
     rec.add_argument("--keep-failures", action="store_true", help="also write unsuccessful episodes")
-    rec.add_argument("--pause", type=float, default=1.0, help="seconds between the end of an episode and the next reset")
-    rec.add_argument("--timeout", type=float, default=30.0, help="give up if no simulator appears within this (s; 0 = wait)")
+    rec.add_argument(
+        "--pause", type=float, default=1.0, help="seconds between the end of an episode and the next reset"
+    )
+    rec.add_argument(
+        "--timeout", type=float, default=30.0, help="give up if no simulator appears within this (s; 0 = wait)"
+    )
     rec.add_argument("--speed", type=float, default=1.0, help="keyboard: linear.x of a forward key")
     rec.add_argument("--turn", type=float, default=1.0, help="keyboard: angular.z of a turn key")
     rec.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else 0)")
-    rec.add_argument("--set", dest="overrides", action="append", default=[], metavar="GROUP.KEY=VALUE",
-                     help="override a config parameter, e.g. --set seed=3 (repeatable)")
+    rec.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="GROUP.KEY=VALUE",
+        help="override a config parameter, e.g. --set seed=3 (repeatable)",
+    )
 
 
 def main(args) -> int:
@@ -431,17 +330,31 @@ def main(args) -> int:
     if args.teleop == "scripted":
         from ppod_ros.envs import ARENA_TASKS
 
-        if not any(str(cfg.get("task", "")).startswith(t) for t in ARENA_TASKS):
-            print(f"ppod demos record: --teleop scripted drives the arena tasks only, not '{cfg.get('task')}'",
-                  file=sys.stderr)
+        if not any(str(cfg.task).startswith(t) for t in ARENA_TASKS):
+            print(
+                f"ppod demos record: --teleop scripted drives the arena tasks only, not '{cfg.task}'", file=sys.stderr
+            )
             return 2
-    writer = DemoWriter(args.out, cfg["task"], keep_failures=args.keep_failures,
-                        success_threshold=float(cfg["replay"].get("success_threshold", 0.0)),
-                        meta={"env_id": cfg["env_id"]})
+    writer = DemoWriter(
+        args.out,
+        cfg.task,
+        keep_failures=args.keep_failures,
+        success_threshold=float(cfg.replay.success_threshold),
+        meta={"env_id": cfg.env_id},
+    )
     try:
-        node = CaptureNode(cfg, writer, slot=args.slot, teleop=args.teleop, n=args.n, domain_id=args.domain_id,
-                           pause=args.pause, speed=args.speed, turn=args.turn,
-                           log=lambda m: print(m, flush=True))
+        node = CaptureNode(
+            cfg,
+            writer,
+            slot=args.slot,
+            teleop=args.teleop,
+            n=args.n,
+            domain_id=args.domain_id,
+            pause=args.pause,
+            speed=args.speed,
+            turn=args.turn,
+            log=lambda m: print(m, flush=True),
+        )
     except OSError as exc:
         print(f"ppod demos record: {exc}", file=sys.stderr)
         return 2
@@ -455,6 +368,8 @@ def main(args) -> int:
         code = 130 if not writer.kept else 0
     finally:
         node.close()
-    print(f"{len(writer.kept)} episode(s) written to {args.out} ({writer.finished} finished, "
-          f"{writer.successes} successful)")
+    print(
+        f"{len(writer.kept)} episode(s) written to {args.out} ({writer.finished} finished, "
+        f"{writer.successes} successful)"
+    )
     return code

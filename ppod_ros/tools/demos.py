@@ -36,11 +36,12 @@ def default_dir(task: str) -> Path:
     return DATA_DIR / task
 
 
-def make_scripted_demos(task: str, n: int | None = None, out: Path | None = None, seed: int = 0, log=print) -> list[Path]:
+def make_scripted_demos(
+    task: str, n: int | None = None, out: Path | None = None, seed: int = 0, log=print
+) -> list[Path]:
     import ppod_ros.envs  # noqa: F401
     from ppod_ros.envs import scripted
-
-    from ppod_ros.core.episode import write_episode
+    from ppod_ros.io.bags import write_episode
 
     env_id, ctrl_name, n_default, reset_options = SCRIPTED[task]
     n = n_default if n is None else n
@@ -69,11 +70,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="ppod demos", description="Make, inspect and check demonstration bags.")
     sub = ap.add_subparsers(dest="cmd", required=True)
     mk = sub.add_parser("make", help="record demonstrations with the task's scripted controller")
-    mk.add_argument("task", help=f"one of {', '.join(SCRIPTED)} or an arena task ({', '.join(ARENA_TASKS)}, with _mini for the reduced variant)")
+    mk.add_argument(
+        "task",
+        help=f"one of {', '.join(SCRIPTED)} or an arena task ({', '.join(ARENA_TASKS)}, "
+        "with _mini for the reduced variant)",
+    )
     mk.add_argument("--n", type=int, help="number of successful demos (default: the task's)")
     mk.add_argument("--out", type=Path, help="output folder (default: ppod_ros/data/demos/TASK)")
     mk.add_argument("--seed", type=int, default=0)
-    for name, helptext in (("info", "list the episodes in a folder or bag"), ("check", "validate bags; exit 1 on any invalid one")):
+    for name, helptext in (
+        ("info", "list the episodes in a folder or bag"),
+        ("check", "validate bags; exit 1 on any invalid one"),
+    ):
         p = sub.add_parser(name, help=helptext)
         p.add_argument("target", type=Path)
         p.add_argument("--task", help="also require this task name in the metadata")
@@ -100,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ppod demos: unknown task '{args.task}'", file=sys.stderr)
         return 2
 
-    from ppod_ros.core.episode import EpisodeFileError, read_episode
+    from ppod_ros.io.bags import EpisodeFileError, read_episode
 
     try:
         bags = _bags(args.target)
@@ -117,7 +125,10 @@ def main(argv: list[str] | None = None) -> int:
             continue
         if args.cmd == "info":
             m = ep.meta
-            print(f"{bag}: task={m.get('task')} length={len(ep)} return={ep.ret:.3f} success={m.get('success')} source={m.get('source')} obs={tuple(ep.obs.shape[1:])}")
+            print(
+                f"{bag}: task={m.get('task')} length={len(ep)} return={ep.ret:.3f} success={m.get('success')} "
+                f"source={m.get('source')} obs={tuple(ep.obs.shape[1:])}"
+            )
     if args.cmd == "check":
         print(f"{len(bags) - bad} valid, {bad} invalid")
     return 1 if bad else 0

@@ -26,6 +26,7 @@ available from the wheels).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import signal
 import subprocess
@@ -35,6 +36,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ppod_ros.core.config import Config
 from ppod_ros.ros.environment import DEFAULT_DOMAIN_ID, effective_domain_id, ros_environment
 
 COLOURS = ("\033[36m", "\033[33m", "\033[35m", "\033[32m", "\033[34m", "\033[31m")
@@ -64,7 +66,7 @@ def _describe_exit(code: int) -> str:
 @dataclass
 class NodeSpec:
     name: str
-    module: str  # 'sim_node.main'
+    module: str  # 'sim_node.node'
     extra: list[str] = field(default_factory=list)  # more --ros-args
     resume_on_respawn: bool = False
 
@@ -81,9 +83,19 @@ class _Child:
 
 
 class Launcher:
-    def __init__(self, specs: list[NodeSpec], params_file: Path, env: dict, log_dir: Path | None,
-                 respawn: bool = False, respawn_delay: float = 1.0, grace: float = 10.0,
-                 colour: bool | None = None, out=None, python: str | None = None):
+    def __init__(
+        self,
+        specs: list[NodeSpec],
+        params_file: Path,
+        env: dict,
+        log_dir: Path | None,
+        respawn: bool = False,
+        respawn_delay: float = 1.0,
+        grace: float = 10.0,
+        colour: bool | None = None,
+        out=None,
+        python: str | None = None,
+    ):
         self.params_file = Path(params_file)
         self.env = env
         self.log_dir = log_dir
@@ -126,8 +138,17 @@ class Launcher:
     # -- processes --------------------------------------------------------------------------
     def command(self, child: _Child) -> list[str]:
         s = child.spec
-        cmd = [self.python, "-m", s.module, "--ros-args", "--params-file", str(self.params_file),
-               "-r", f"__node:={s.name}", *s.extra]
+        cmd = [
+            self.python,
+            "-m",
+            s.module,
+            "--ros-args",
+            "--params-file",
+            str(self.params_file),
+            "-r",
+            f"__node:={s.name}",
+            *s.extra,
+        ]
         if child.respawns and s.resume_on_respawn:
             cmd += ["-p", "ros.resume:=true"]
         return cmd
@@ -138,8 +159,14 @@ class Launcher:
         if self.colour:
             env.setdefault("RCUTILS_COLORIZED_OUTPUT", "1")
         child.proc = subprocess.Popen(
-            self.command(child), env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_set_pdeathsig)
+            self.command(child),
+            env=env,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,
+            preexec_fn=_set_pdeathsig,
+        )
         child.restart_at = None
         child.reader = threading.Thread(target=self._pump, args=(child, child.proc), daemon=True)
         child.reader.start()
@@ -215,14 +242,14 @@ class Launcher:
                 self.say(f"{c.spec.name} died ({_describe_exit(code)})")
                 if code == 2:
                     c.finished = True
-                    self.say(f"{c.spec.name} could not start (configuration error, see its output): "
-                             f"stopping the stack")
+                    self.say(f"{c.spec.name} could not start (configuration error, see its output): stopping the stack")
                     return 1
                 if self.respawn and c.respawns < MAX_RESPAWNS:
                     c.respawns += 1
                     c.restart_at = now + self.respawn_delay
-                    self.say(f"respawning {c.spec.name} in {self.respawn_delay:g} s "
-                             f"(respawn {c.respawns}/{MAX_RESPAWNS})")
+                    self.say(
+                        f"respawning {c.spec.name} in {self.respawn_delay:g} s (respawn {c.respawns}/{MAX_RESPAWNS})"
+                    )
                     continue
                 c.finished = True
                 self.say(f"{c.spec.name} is not respawned: stopping the stack")
@@ -233,7 +260,7 @@ class Launcher:
 
 
 # --- config -> parameter file -------------------------------------------------------------------
-def params_document(cfg: dict) -> dict:
+def params_document(cfg: Config) -> dict:
     """The merged config as a ``/**`` ROS parameter file document (empty mappings dropped: a
     parameter needs a value)."""
 
@@ -249,35 +276,39 @@ def params_document(cfg: dict) -> dict:
             out[k] = list(v) if isinstance(v, tuple) else v
         return out
 
-    return {"/**": {"ros__parameters": clean(cfg)}}
+    return {"/**": {"ros__parameters": clean(cfg.to_dict())}}
 
 
-def write_params_file(cfg: dict, path: Path) -> Path:
+def write_params_file(cfg: Config, path: Path) -> Path:
     import yaml
 
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
-    tmp.write_text("# written by `ppod launch`: the merged config every node of this run loaded\n"
-                   + yaml.safe_dump(params_document(cfg), sort_keys=False, default_flow_style=None))
+    tmp.write_text(
+        "# written by `ppod launch`: the merged config every node of this run loaded\n"
+        + yaml.safe_dump(params_document(cfg), sort_keys=False, default_flow_style=None)
+    )
     tmp.replace(path)
     return path
 
 
-def node_specs(cfg: dict) -> list[NodeSpec]:
-    ros = cfg.get("ros", {})
-    n = int(cfg["num_envs"])
-    k = max(1, min(int(ros.get("sim_processes", 1)), n))
-    specs = [NodeSpec("replay_node", "replay_node.main", resume_on_respawn=True)]
+def node_specs(cfg: Config) -> list[NodeSpec]:
+    n = cfg.num_envs
+    k = max(1, min(cfg.ros.sim_processes, n))
+    specs = [NodeSpec("replay_node", "replay_node.node", resume_on_respawn=True)]
     if k == 1:
-        specs.append(NodeSpec("sim_node", "sim_node.main"))
+        specs.append(NodeSpec("sim_node", "sim_node.node"))
     else:
         first = 0
         for i in range(k):
             size = n // k + (1 if i < n % k else 0)
-            specs.append(NodeSpec(f"sim_node_{i}", "sim_node.main",
-                                  ["-p", f"ros.first_slot:={first}", "-p", f"ros.num_slots:={size}"]))
+            specs.append(
+                NodeSpec(
+                    f"sim_node_{i}", "sim_node.node", ["-p", f"ros.first_slot:={first}", "-p", f"ros.num_slots:={size}"]
+                )
+            )
             first += size
-    specs.append(NodeSpec("learner_node", "learner_node.main", resume_on_respawn=True))
+    specs.append(NodeSpec("learner_node", "learner_node.node", resume_on_respawn=True))
     return specs
 
 
@@ -286,14 +317,20 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(
         prog="ppod launch",
-        description="Start sim_node, replay_node and learner_node for a config file (like ros2 launch).")
+        description="Start sim_node, replay_node and learner_node for a config file (like ros2 launch).",
+    )
     ap.add_argument("config", help="config/*.yaml (ros__parameters file)")
-    ap.add_argument("--domain-id", type=int, default=None,
-                    help=f"ROS_DOMAIN_ID for the stack (default: $ROS_DOMAIN_ID, else {DEFAULT_DOMAIN_ID})")
+    ap.add_argument(
+        "--domain-id",
+        type=int,
+        default=None,
+        help=f"ROS_DOMAIN_ID for the stack (default: $ROS_DOMAIN_ID, else {DEFAULT_DOMAIN_ID})",
+    )
     ap.add_argument("--respawn", action="store_true", help="restart nodes that die (ros.respawn)")
     add_override_arguments(ap)
-    ap.add_argument("--grace", type=float, default=10.0,
-                    help="seconds between SIGINT and SIGTERM when stopping (default 10)")
+    ap.add_argument(
+        "--grace", type=float, default=10.0, help="seconds between SIGINT and SIGTERM when stopping (default 10)"
+    )
     ap.add_argument("--no-color", action="store_true", help="no colours in the output")
     args = ap.parse_args(argv)
 
@@ -306,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ppod launch: {exc}", file=sys.stderr)
         return 2
     if args.respawn:
-        cfg["ros"]["respawn"] = True
+        cfg = dataclasses.replace(cfg, ros=dataclasses.replace(cfg.ros, respawn=True))
     try:
         env = ros_environment(domain_id=args.domain_id)
         domain = effective_domain_id(env)
@@ -314,14 +351,23 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ppod launch: {exc}", file=sys.stderr)
         return 2
     env["ROS_DOMAIN_ID"] = str(domain)
-    run_dir = Path(cfg["run_dir"])
+    run_dir = Path(cfg.run_dir)
     params = write_params_file(cfg, run_dir / "launch_params.yaml")
-    launcher = Launcher(node_specs(cfg), params, env, run_dir / "logs", respawn=bool(cfg["ros"]["respawn"]),
-                        respawn_delay=float(cfg["ros"]["respawn_delay"]), grace=args.grace,
-                        colour=False if args.no_color else None)
-    launcher.say(f"{cfg['algo']} on {cfg['env_id']}, {cfg['num_envs']} slots; ROS_DOMAIN_ID={domain}, "
-                 f"ROS_AUTOMATIC_DISCOVERY_RANGE={env['ROS_AUTOMATIC_DISCOVERY_RANGE']}; run_dir {run_dir}; "
-                 f"parameters {params}")
+    launcher = Launcher(
+        node_specs(cfg),
+        params,
+        env,
+        run_dir / "logs",
+        respawn=cfg.ros.respawn,
+        respawn_delay=cfg.ros.respawn_delay,
+        grace=args.grace,
+        colour=False if args.no_color else None,
+    )
+    launcher.say(
+        f"{cfg.algo} on {cfg.env_id}, {cfg.num_envs} slots; ROS_DOMAIN_ID={domain}, "
+        f"ROS_AUTOMATIC_DISCOVERY_RANGE={env['ROS_AUTOMATIC_DISCOVERY_RANGE']}; run_dir {run_dir}; "
+        f"parameters {params}"
+    )
     return launcher.run()
 
 

@@ -51,11 +51,13 @@ class CliSession:
 
         self.rclpy = rclpy
         self.context = Context()
-        rclpy.init(context=self.context, domain_id=effective_domain_id(),
-                   signal_handler_options=SignalHandlerOptions.NO)
+        rclpy.init(
+            context=self.context, domain_id=effective_domain_id(), signal_handler_options=SignalHandlerOptions.NO
+        )
         if node_name is None:  # hidden name (leading underscore), like ros2cli's own node
-            self.node = rclpy.create_node(f"_ppod_cli_{os.getpid()}", context=self.context,
-                                          start_parameter_services=False, enable_rosout=False)
+            self.node = rclpy.create_node(
+                f"_ppod_cli_{os.getpid()}", context=self.context, start_parameter_services=False, enable_rosout=False
+            )
         else:
             self.node = rclpy.create_node(node_name, context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
@@ -78,8 +80,7 @@ class CliSession:
     def pending_endpoints(self) -> bool:
         """Some endpoint is known whose node is not (yet): discovery is still under way."""
         for name, _types in self.node.get_topic_names_and_types():
-            for info in (self.node.get_publishers_info_by_topic(name)
-                         + self.node.get_subscriptions_info_by_topic(name)):
+            for info in self.node.get_publishers_info_by_topic(name) + self.node.get_subscriptions_info_by_topic(name):
                 if info.node_name.startswith("_NODE_NAME_UNKNOWN"):
                     return True
         return False
@@ -132,9 +133,12 @@ def _duration(d) -> str:
 def format_qos(q, indent: str = "  ") -> str:
     lines = [
         f"{indent}Reliability: {_enum_name(q.reliability)}",
-        f"{indent}History (Depth): " + (f"{_enum_name(q.history)} ({q.depth})"
-                                        if _enum_name(q.history) not in ("UNKNOWN", "SYSTEM_DEFAULT")
-                                        else _enum_name(q.history)),
+        f"{indent}History (Depth): "
+        + (
+            f"{_enum_name(q.history)} ({q.depth})"
+            if _enum_name(q.history) not in ("UNKNOWN", "SYSTEM_DEFAULT")
+            else _enum_name(q.history)
+        ),
         f"{indent}Durability: {_enum_name(q.durability)}",
         f"{indent}Lifespan: {_duration(q.lifespan)}",
         f"{indent}Deadline: {_duration(q.deadline)}",
@@ -172,8 +176,9 @@ def format_endpoint(info) -> str:
 def to_plain(value, truncate_length: int = 128, no_arr: bool = False):
     """A message (or field value) as plain Python data, the way ``ros2 topic echo`` prints it."""
     if hasattr(value, "get_fields_and_field_types"):
-        return {name: to_plain(getattr(value, name), truncate_length, no_arr)
-                for name in value.get_fields_and_field_types()}
+        return {
+            name: to_plain(getattr(value, name), truncate_length, no_arr) for name in value.get_fields_and_field_types()
+        }
     if isinstance(value, (bytes, bytearray)):
         return value[0] if len(value) == 1 else list(value)
     if isinstance(value, str):
@@ -199,8 +204,11 @@ def message_to_yaml(msg, truncate_length: int = 128, no_arr: bool = False) -> st
 
     data = to_plain(msg, truncate_length, no_arr)
     if not isinstance(data, dict):
-        return yaml.safe_dump(data, default_flow_style=False, sort_keys=False, width=10**6).rstrip("\n") \
+        return (
+            yaml.safe_dump(data, default_flow_style=False, sort_keys=False, width=10**6)
+            .rstrip("\n")
             .removesuffix("\n...")
+        )
     return yaml.safe_dump(data, default_flow_style=False, sort_keys=False, width=10**6).rstrip("\n")
 
 
@@ -266,7 +274,9 @@ def cmd_info(args) -> int:
 
         # endpoint discovery can precede the node names (ros_discovery_info): wait briefly for them
         pubs, subs = s.wait_for(endpoints, min(args.timeout, 2.0)) or (
-            s.node.get_publishers_info_by_topic(name), s.node.get_subscriptions_info_by_topic(name))
+            s.node.get_publishers_info_by_topic(name),
+            s.node.get_subscriptions_info_by_topic(name),
+        )
         print(f"Type: {', '.join(found)}")
         if args.verbose:
             print()
@@ -307,8 +317,10 @@ def _resolve_type(s: CliSession, name: str, given: str | None, timeout: float):
         return msg_class(given), given
     types = s.wait_for(lambda: _topic_types(s, name), timeout)
     if not types:
-        raise LookupError(f"could not determine the type of '{name}' (no such topic after "
-                          f"{timeout:g} s; pass the type as 'pkg/msg/Type')")
+        raise LookupError(
+            f"could not determine the type of '{name}' (no such topic after "
+            f"{timeout:g} s; pass the type as 'pkg/msg/Type')"
+        )
     if len(types) > 1:
         raise LookupError(f"'{name}' has several types {types}: pass one explicitly")
     return msg_class(types[0]), types[0]
@@ -376,8 +388,9 @@ def cmd_hz(args) -> int:
             return 1
         pubs = _wait_for_publisher(s, name, args.timeout) or []
         stamps: deque = deque(maxlen=args.window)
-        s.node.create_subscription(cls, name, lambda _m: stamps.append(time.monotonic()),
-                                   _compatible_qos(pubs), raw=True)
+        s.node.create_subscription(
+            cls, name, lambda _m: stamps.append(time.monotonic()), _compatible_qos(pubs), raw=True
+        )
         end = time.monotonic() + args.duration if args.duration else None
         next_print = time.monotonic() + 1.0
         printed = False
@@ -391,8 +404,11 @@ def cmd_hz(args) -> int:
                         print("no new messages" if stamps else "waiting for messages", flush=True)
                     continue
                 rate, mn, mx, sd = st
-                print(f"average rate: {rate:.3f}\n\tmin: {mn:.3f}s max: {mx:.3f}s std dev: {sd:.5f}s "
-                      f"window: {len(stamps)}", flush=True)
+                print(
+                    f"average rate: {rate:.3f}\n\tmin: {mn:.3f}s max: {mx:.3f}s std dev: {sd:.5f}s "
+                    f"window: {len(stamps)}",
+                    flush=True,
+                )
                 printed = True
         return 0 if printed or not args.duration else 1
     except KeyboardInterrupt:
@@ -424,11 +440,20 @@ def topic_main(argv: list[str] | None = None) -> int:
     p.add_argument("message_type", nargs="?", help="'pkg/msg/Type' (default: from the graph)")
     p.add_argument("--once", action="store_true", help="print one message and exit")
     p.add_argument("--field", help="print only this field (dotted path, e.g. header.stamp)")
-    p.add_argument("--truncate-length", "-l", type=int, default=128,
-                   help="longest array / string shown (default 128; -1: everything)")
+    p.add_argument(
+        "--truncate-length",
+        "-l",
+        type=int,
+        default=128,
+        help="longest array / string shown (default 128; -1: everything)",
+    )
     p.add_argument("--no-arr", action="store_true", help="do not print array fields")
-    p.add_argument("--timeout", type=float, default=5.0,
-                   help="discovery wait, and with --once the wait for the message (default 5)")
+    p.add_argument(
+        "--timeout",
+        type=float,
+        default=5.0,
+        help="discovery wait, and with --once the wait for the message (default 5)",
+    )
     _common(p)
     p.set_defaults(func=cmd_echo)
 
@@ -436,7 +461,9 @@ def topic_main(argv: list[str] | None = None) -> int:
     p.add_argument("topic_name")
     p.add_argument("message_type", nargs="?", help="'pkg/msg/Type' (default: from the graph)")
     p.add_argument("--window", "-w", type=int, default=10000, help="intervals averaged (default 10000)")
-    p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (default: run until Ctrl-C)")
+    p.add_argument(
+        "--duration", type=float, default=0.0, help="stop after this many seconds (default: run until Ctrl-C)"
+    )
     p.add_argument("--timeout", type=float, default=5.0, help="discovery wait in seconds (default 5)")
     _common(p)
     p.set_defaults(func=cmd_hz)
@@ -458,7 +485,7 @@ def cmd_node_list(args) -> int:
         def names():
             out = []
             for n, ns in s.node.get_node_names_and_namespaces():
-                fq = (ns.rstrip("/") + "/" + n)
+                fq = ns.rstrip("/") + "/" + n
                 if fq == me:
                     continue
                 if not args.all and (n.startswith("_") or "/_" in ns):

@@ -1,0 +1,192 @@
+"""The learner node's batching and de-duplication, without rclpy: which steps to hand to the learner, and when.
+
+Each slot's source runs in lockstep: it publishes step ``t + 1`` only after it received the action for
+step ``t``. The session collects complete steps (``offer``) and answers them in batches with
+:meth:`ppod_ros.algo.learner.Learner.act`, one forward pass for all of them.
+
+Batching rule. A slot is *awaited* when it was answered and its episode goes on: its next step comes
+right away. A slot whose episode ended is not awaited (its next step comes after a reset, which may take
+long), nor is a slot whose step the learner holds until the PPO update (it cannot send another before
+the update answers it). The session acts as soon as every awaited slot has reported, else when the
+flush timer, armed at the first step of a partial batch, fires ``ros.batch_wait`` seconds later
+(``batch_wait <= 0``: act on every step at once). A slow or dead source then costs the others at most
+``batch_wait`` per step.
+
+Duplicates. A source re-publishes a step it got no answer to after ``ros.resend_timeout``: the answer
+may have been lost on the way, or the step itself. A step already handed to the learner is therefore
+answered again with the very action published for it (acting again would advance the learner's
+per-slot state a second time, and the source may already have executed the first answer); a duplicate
+of a step still held for the update is only counted, its answer comes with the update.
+
+Also: a step older than the slot's last one in the same episode is stale (a late re-publish) and
+dropped; a second step for a slot that already has one waiting forces the earlier one to be answered
+first, so a slot's steps reach the learner in order; a step the learner rejected does not count as
+received, so the step the learner expects is still welcome (and is not taken for a duplicate).
+
+Time is passed in (``now``, monotonic seconds) so all of this is tested deterministically; the flush
+timer itself lives in the node, behind :class:`BatchPort`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Protocol
+
+from ppod_ros.core.protocol import ActionMsg, StepMsg
+
+Key = tuple[int, int]
+
+
+class BatchLearner(Protocol):
+    """What the session needs of :class:`ppod_ros.algo.learner.Learner`."""
+
+    @property
+    def held(self) -> Mapping[int, object]:
+        """Slots whose step is held until after the update (answered by a later ``act``)."""
+        ...
+
+    @property
+    def done(self) -> bool: ...
+
+    def act(self, msgs: dict[int, StepMsg]) -> dict[int, ActionMsg]:
+        """Answers (a subset of) ``msgs`` and any held slots released by an update."""
+        ...
+
+
+class BatchPort(Protocol):
+    """What the session asks of its node."""
+
+    def publish_action(self, slot: int, action: ActionMsg, resend: bool = False) -> None:
+        """Publish ``action`` on the slot's action topic. ``resend``: the same object as last time for this
+        slot (a duplicate's answer), so a node may publish the encoding it cached then."""
+        ...
+
+    def arm_flush(self) -> None:
+        """Start the one-shot flush timer: call :meth:`BatchSession.flush` in ``batch_wait`` seconds."""
+        ...
+
+    def cancel_flush(self) -> None:
+        """Stop the flush timer (a no-op when it is not running)."""
+        ...
+
+
+class BatchSession:
+    """Collects paired steps per slot, answers them in batches through ``learner``, publishes via ``out``."""
+
+    def __init__(self, learner: BatchLearner, num_slots: int, batch_wait: float, out: BatchPort, now: float):
+        """``now``: the session's start, for ``steps_per_s`` (and the throughput clock before the first step)."""
+        self.learner = learner
+        self.num_slots = int(num_slots)
+        self.batch_wait = float(batch_wait)
+        self.out = out
+        self.t0 = now
+        self.t_first: float | None = None  # first step handed to the learner (throughput clock)
+        self.steps_in = 0  # steps handed to the learner (rejected ones included)
+        self.duplicates = 0
+        self._ready: dict[int, StepMsg] = {}  # slot -> step waiting for the next act()
+        self._last_in: list[Key | None] = [None] * self.num_slots  # key last handed to the learner
+        self._last_out: list[ActionMsg | None] = [None] * self.num_slots  # action last published
+        self._outstanding: set[int] = set()  # answered slots whose next step comes right away
+        self._done_slots: set[int] = set()  # handed a step that ends its episode, not answered yet
+        self._flush_deadline: float | None = None  # when the armed flush timer fires; None: not armed
+
+    # -- input ------------------------------------------------------------------------------------
+    def offer(self, slot: int, step: StepMsg, now: float) -> None:
+        """A complete step (observation and record paired) arrived for ``slot``."""
+        if not 0 <= slot < self.num_slots:
+            raise ValueError(f"slot {slot} outside 0..{self.num_slots - 1}")
+        last = self._last_in[slot]
+        if last == step.key:  # a re-published step: answer it again (if answered yet)
+            self.duplicates += 1
+            prev = self._last_out[slot]
+            if prev is not None and prev.key == step.key:
+                self.out.publish_action(slot, prev, resend=True)
+            return
+        if last is not None and step.episode == last[0] and step.t < last[1]:
+            return  # stale
+        waiting = self._ready.get(slot)
+        if waiting is not None:
+            if waiting.key == step.key:
+                return  # re-published before we acted on it: it is answered with the batch
+            self._act(now)  # keep the slot's order: answer the earlier step first
+        self._ready[slot] = step
+        self._maybe_act(now)
+
+    def flush(self, now: float) -> None:
+        """The flush timer fired: answer whatever has reported."""
+        self._flush_deadline = None
+        self.out.cancel_flush()
+        if self._ready:
+            self._act(now)
+
+    # -- queries ----------------------------------------------------------------------------------
+    @property
+    def flush_deadline(self) -> float | None:
+        """When the armed flush timer is due (``None``: not armed); for hosts that poll instead of a timer."""
+        return self._flush_deadline
+
+    @property
+    def ready_slots(self) -> frozenset[int]:
+        """Slots with a step waiting for the next batch."""
+        return frozenset(self._ready)
+
+    @property
+    def awaited_slots(self) -> frozenset[int]:
+        """Slots the current batch waits for: answered, episode running, plus those already in."""
+        return frozenset(self._outstanding | self._ready.keys())
+
+    def last_action(self, slot: int) -> ActionMsg | None:
+        return self._last_out[slot]
+
+    def elapsed(self, now: float) -> float:
+        """Seconds since the first step (since the start before any): the run's wall clock."""
+        return now - (self.t_first if self.t_first is not None else self.t0)
+
+    def stats(self, now: float) -> dict[str, float]:
+        return {
+            "steps_in": self.steps_in,
+            "duplicates": self.duplicates,
+            "steps_per_s": self.steps_in / max(now - self.t0, 1e-9),
+            "held_slots": len(self.learner.held),
+        }
+
+    # -- acting -----------------------------------------------------------------------------------
+    def _maybe_act(self, now: float) -> None:
+        """Answer now if every slot we wait for has reported, else within ``batch_wait``."""
+        if not self._ready:
+            return
+        if self.batch_wait <= 0 or len(self._ready) >= len(self._outstanding | self._ready.keys()):
+            self._flush_deadline = None
+            self.out.cancel_flush()
+            self._act(now)
+        elif self._flush_deadline is None:
+            # armed once per partial batch: later steps of the batch do not push the deadline back
+            self._flush_deadline = now + self.batch_wait
+            self.out.arm_flush()
+
+    def _act(self, now: float) -> None:
+        msgs, self._ready = self._ready, {}
+        if self.t_first is None:
+            self.t_first = now
+        previous = {k: self._last_in[k] for k in msgs}
+        for k, m in msgs.items():
+            self._last_in[k] = m.key
+            self._outstanding.discard(k)
+            if m.done:
+                self._done_slots.add(k)
+        self.steps_in += len(msgs)
+        answers = self.learner.act(msgs)
+        held = self.learner.held
+        for k in msgs:
+            if k not in answers and k not in held:
+                # rejected by the learner (e.g. does not follow the slot's pending step): it does not
+                # count as received, so the step it expects is still welcome
+                self._last_in[k] = previous[k]
+                self._done_slots.discard(k)
+        for k, a in answers.items():  # may include held slots released by an update
+            self.out.publish_action(k, a)
+            self._last_out[k] = a
+            if k in self._done_slots:
+                self._done_slots.discard(k)
+            else:
+                self._outstanding.add(k)  # its next step comes right away (not after a reset)

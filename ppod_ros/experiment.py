@@ -1,0 +1,282 @@
+"""One factory for every process: the in-process trainer and the three nodes build from here.
+
+:func:`build` turns a :class:`~ppod_ros.core.config.Config` into an :class:`Experiment`, which makes
+the parts each process needs, each from its own config group and the algorithm's registry entry:
+
+=========================  ==================================================  ====================
+part                       made by                                             used by
+=========================  ==================================================  ====================
+env (gymnasium)            :meth:`Experiment.env`                              trainer, sim_node
+replay store (D_R, D_V)    :meth:`Experiment.store` (demos or a saved store)   trainer, replay_node
+coordinator (schedule)     :meth:`Experiment.coordinator`                      trainer, replay_node
+learner (model, PPO, GAIL) :meth:`Experiment.learner`                          trainer, learner_node
+run logger                 :meth:`Experiment.run_logger`                       trainer, learner_node
+=========================  ==================================================  ====================
+
+Nothing is assembled anywhere else, so a config key means the same thing with and without ROS.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from ppod_ros.algo.learner import Learner
+from ppod_ros.algo.replay import INDEX_NAME, ReplayStore
+from ppod_ros.algo.sources import Coordinator
+from ppod_ros.core.config import Config, ConfigError, effective_replay
+from ppod_ros.core.episode import Episode
+from ppod_ros.core.registry import Algorithm, algorithm
+from ppod_ros.io.bags import EpisodeFileError, read_episode
+
+Log = Callable[[str], None]
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def torch_threads(cfg: Config, obs_space: gym.spaces.Space, shares_machine: bool) -> int | None:
+    """The torch intra-op thread count; ``None`` keeps torch's default.
+
+    ``torch_threads`` > 0 wins. Auto: one thread for vector observations (an MLP's tiny matrices
+    only lose from threading and collapse under CPU contention), and one thread when the learner
+    shares a small machine with the sim and replay processes (its intra-op threads then spin against
+    them: a 64x64 MLP forward was measured 30x slower); torch's default otherwise.
+    """
+    if cfg.torch_threads > 0:
+        return cfg.torch_threads
+    if len(obs_space.shape or ()) != 3:
+        return 1
+    if shares_machine and (os.cpu_count() or 1) <= 4:
+        return 1
+    return None
+
+
+def make_env(cfg: Config) -> gym.Env:
+    """``gymnasium.make`` of the configured env (the project's ids registered first)."""
+    import ppod_ros.envs  # noqa: F401  (registers the project's env ids)
+
+    return gym.make(cfg.env_id, **cfg.env_kwargs)
+
+
+def demo_bags(demo_dir: str) -> list[Path]:
+    """The episode bags in ``demo_dir``: ``*.mcap`` files and bag folders."""
+    path = Path(demo_dir)
+    if not path.is_dir():
+        raise ConfigError(f"demo_dir '{demo_dir}' is not a folder (make demos with `ppod demos make`)")
+    return sorted(path.glob("*.mcap")) + sorted(
+        p for p in path.iterdir() if p.is_dir() and (p / "metadata.yaml").exists()
+    )
+
+
+@dataclass
+class Experiment:
+    """Everything one run needs to know, and the factory of its parts."""
+
+    cfg: Config
+    algo: Algorithm
+    obs_space: gym.spaces.Box
+    action_space: gym.spaces.Space
+    log: Log = print
+    _demos: list[Episode] | None = field(default=None, repr=False)
+
+    # -- parts ---------------------------------------------------------------------------------
+    def env(self) -> gym.Env:
+        return make_env(self.cfg)
+
+    def demos(self) -> list[Episode]:
+        """The demonstrations in ``demo_dir`` that fit this task: a bag for another task or with
+        observations of another shape is rejected with a message naming the file."""
+        cfg = self.cfg
+        if not cfg.demo_dir:
+            return []
+        if self._demos is not None:
+            return list(self._demos)
+        bags = demo_bags(cfg.demo_dir)
+        out = []
+        for f in bags:
+            try:
+                ep = read_episode(f, expect_task=cfg.task)
+            except EpisodeFileError as exc:
+                self.log(f"rejected demonstration: {exc}")
+                continue
+            if tuple(ep.obs.shape[1:]) != tuple(self.obs_space.shape):
+                self.log(
+                    f"rejected demonstration {f}: observations {tuple(ep.obs.shape[1:])}, "
+                    f"the env has {tuple(self.obs_space.shape)}"
+                )
+                continue
+            out.append(ep)
+        if bags and not out:
+            self.log(f"none of the {len(bags)} bags in {cfg.demo_dir} is usable for task '{cfg.task}'")
+        self._demos = out
+        return list(out)
+
+    def store(self, resume: bool = False) -> ReplayStore:
+        """D_R and D_V: the store saved in ``run_dir/replay`` when resuming and one was saved, else a
+        fresh one holding the demonstrations (if the algorithm loads them)."""
+        cfg = self.cfg
+        replay = effective_replay(cfg)
+        directory = self.store_dir
+        if resume and (directory / INDEX_NAME).exists():
+            store = ReplayStore.load(directory, replay, seed=cfg.seed)
+            self.log(f"resumed the replay store from {directory}")
+            return store
+        if resume:
+            self.log(f"resume: nothing saved in {directory} yet, starting from the demonstrations")
+        store = ReplayStore(replay, seed=cfg.seed)
+        if self.algo.loads_demos:
+            for ep in self.demos():
+                store.add_demo(ep)
+        if self.algo.needs_demos and not store.demos():
+            raise ConfigError(f"algo {self.algo.name} needs demonstrations (demo_dir)")
+        return store
+
+    def coordinator(self, store: ReplayStore, num_slots: int, seed: int | None = None) -> Coordinator:
+        cfg = self.cfg
+        return Coordinator(
+            store,
+            num_slots,
+            seed=cfg.seed if seed is None else seed,
+            task=cfg.task,
+            window=cfg.log.window,
+            add_successes=cfg.replay.add_successes,
+        )
+
+    def learner(self, num_slots: int, logger: Log | None = None) -> Learner:
+        """The policy, rollout storage and update; for GAIL with the discriminator's reward wired in."""
+        cfg = self.cfg
+        learner = Learner(
+            self.obs_space,
+            self.action_space,
+            num_slots,
+            model=cfg.model,
+            ppo=cfg.ppo,
+            total_frames=cfg.total_frames,
+            bc_on_replays=self.algo.bc_on_replays,
+            logger=logger,
+        )
+        if self.algo.reward == "gail":
+            learner.reward_transform = self._gail_reward(learner)
+        return learner
+
+    def _gail_reward(self, learner: Learner):
+        from ppod_ros.algo.bc import demo_sequences
+        from ppod_ros.algo.gail import Discriminator, GailReward
+
+        demos = self.demos()
+        if not demos:
+            raise ConfigError(f"algo {self.algo.name} needs demonstrations (demo_dir)")
+        seqs = demo_sequences(demos, learner.k)
+        disc = Discriminator(learner.obs_shape, learner.obs_dtype, self.action_space, self.cfg.gail)
+        return GailReward(
+            disc, np.concatenate([o for o, _ in seqs]), np.concatenate([a for _, a in seqs]), self.cfg.gail
+        )
+
+    def run_logger(self, save_checkpoint: Callable[[], Any] | None = None, log_updates: bool = False) -> RunLogger:
+        return RunLogger(self, save_checkpoint=save_checkpoint, log_updates=log_updates)
+
+    # -- paths ---------------------------------------------------------------------------------
+    @property
+    def run_dir(self) -> Path:
+        return Path(self.cfg.run_dir)
+
+    @property
+    def store_dir(self) -> Path:
+        return self.run_dir / "replay"
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.run_dir / "checkpoint.pt"
+
+
+def build(cfg: Config, *, shares_machine: bool = False, log: Log = print, seed: bool = True) -> Experiment:
+    """The experiment for ``cfg``: seeds every RNG, sets the torch threads and reads the env's
+    spaces (one env made and closed). ``shares_machine``: this process runs beside other processes
+    of the stack (a node)."""
+    if seed:
+        seed_everything(cfg.seed)
+    env = make_env(cfg)
+    try:
+        obs_space, action_space = env.observation_space, env.action_space
+    finally:
+        env.close()
+    n = torch_threads(cfg, obs_space, shares_machine)
+    if n is not None:
+        torch.set_num_threads(n)
+    return Experiment(cfg, algorithm(cfg.algo), obs_space, action_space, log)  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------------------------------------
+# the run logger: one row per update into history, TensorBoard, checkpoints, the summary
+# ---------------------------------------------------------------------------------------------
+REPLAY_KEYS = ("live_frames", "success_rate", "mean_return", "rho", "phi", "dr_size", "dv_size")
+
+
+class RunLogger:
+    """Side work after every update (SB3's callbacks, in one place): a history row of the learner's
+    counters, the replay side's statistics and the losses; TensorBoard scalars in ``run_dir/tb``; a
+    checkpoint every ``log.checkpoint_every`` updates; ``run_dir/summary.json`` at the end."""
+
+    def __init__(self, exp: Experiment, save_checkpoint: Callable[[], Any] | None = None, log_updates: bool = False):
+        self.exp = exp
+        self.cfg = exp.cfg.log
+        self.save_checkpoint = save_checkpoint
+        self.log_updates = log_updates
+        self.history: list[dict] = []
+        self.t0 = time.monotonic()
+        exp.run_dir.mkdir(parents=True, exist_ok=True)
+        self.writer = None
+        if self.cfg.tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(str(exp.run_dir / "tb"))
+
+    def record(self, learner: Learner, replay_stats: dict[str, Any]) -> dict[str, Any]:
+        """Call from ``learner.on_update``; returns the row."""
+        row: dict[str, Any] = {
+            "update": learner.updates,
+            "frames": learner.frames,
+            "fps": learner.fps,
+            "time": time.monotonic() - self.t0,
+        }
+        row.update({k: float(replay_stats[k]) for k in REPLAY_KEYS if k in replay_stats})
+        row.update({k: float(v) for k, v in learner.last_update_stats.items()})
+        self.history.append(row)
+        if self.writer is not None:
+            for k, v in row.items():
+                if k not in ("update", "frames") and v == v:  # skip NaN
+                    self.writer.add_scalar(f"train/{k}", v, learner.frames)
+        if self.log_updates:
+            self.exp.log(
+                f"update {learner.updates}: {learner.frames} frames, {learner.fps:.0f} fps"
+                + (f", success {row['success_rate']:.2f}" if "success_rate" in row else "")
+            )
+        every = self.cfg.checkpoint_every
+        if self.save_checkpoint is not None and every > 0 and learner.updates % every == 0:
+            self.save_checkpoint()
+        return row
+
+    def write_summary(self, summary: dict[str, Any]) -> Path:
+        summary = {**summary, "history": self.history}
+        path = self.exp.run_dir / "summary.json"
+        path.write_text(json.dumps(summary, indent=2, default=float))
+        return path
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None

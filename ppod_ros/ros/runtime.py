@@ -1,0 +1,115 @@
+"""What every node process shares: its start and clean shutdown, input-drop logging, diagnostics.
+
+:func:`spin_node` is the body of each node's ``main(args=None)``: the project's ROS defaults (LOCALHOST
+discovery unless the user set a range), ``rclpy.init``, the node, the executor from
+:func:`ppod_ros.ros.executor.make_executor`, spinning until the node is finished or the process
+gets SIGINT/SIGTERM, and the shutdown in the right order (``node.close()``, ``executor.shutdown()``,
+``destroy_node``, ``rclpy.shutdown``). A bad configuration exits with code 2 and one line naming
+the problem.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from collections.abc import Callable
+from typing import Any
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+
+from ppod_ros.core.config import ConfigError
+from ppod_ros.ros.environment import apply_ros_defaults
+from ppod_ros.ros.executor import make_executor
+
+
+class LogOnce:
+    """Logs the first problem of each kind with what was wrong, counts the rest."""
+
+    def __init__(self, logger):
+        self.logger = logger
+        self.counts: dict[str, int] = {}
+
+    def __call__(self, kind: str, detail: str) -> None:
+        n = self.counts.get(kind, 0) + 1
+        self.counts[kind] = n
+        if n == 1:
+            self.logger.warning(
+                f"dropped ({kind}): {detail} (further '{kind}' drops are counted, not logged; see /diagnostics)"
+            )
+
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+def shutdown_logger(node: Node):
+    """A logger for messages during shutdown (after SIGINT the context is gone and the node's own
+    logger cannot publish to /rosout any more)."""
+    if rclpy.ok(context=node.context):
+        return node.get_logger()
+    return rclpy.logging.get_logger(f"{node.get_name()}.shutdown")
+
+
+def diagnostic_array(node: Node, name: str, message: str, values: dict[str, Any], level: int = 0) -> DiagnosticArray:
+    """A ``diagnostic_msgs/DiagnosticArray`` with one status, ``values`` as key/value strings."""
+    st = DiagnosticStatus()
+    st.level = bytes([level])
+    st.name = name
+    st.message = message
+    st.hardware_id = "ppod_ros"
+    st.values = [KeyValue(key=str(k), value=f"{v:.6g}" if isinstance(v, float) else str(v)) for k, v in values.items()]
+    arr = DiagnosticArray()
+    arr.header.stamp = node.get_clock().now().to_msg()
+    arr.status = [st]
+    return arr
+
+
+def spin_node(factory: Callable[[list[str]], Node], args: list[str] | None, name: str) -> int:
+    """Run one node process; returns its exit code (``node.exit_code``, 2 for a configuration error).
+
+    ``factory(args)`` builds the node. The node may define ``finished`` (spinning stops when it is
+    true) and ``close()`` (called before the executor shuts down).
+    """
+    apply_ros_defaults()
+    argv = list(sys.argv if args is None else args)
+    rclpy.init(args=argv)
+    node = None
+    executor = make_executor()
+    code = 0
+    try:
+        try:
+            node = factory(argv)
+        except (ConfigError, ValueError, TypeError, OSError) as exc:
+            msg = f"{name}: cannot start: {exc}"
+            try:
+                rclpy.logging.get_logger(name).fatal(msg)
+            except Exception:  # noqa: BLE001 - the logger itself may be gone
+                logging.getLogger(name).error(msg)
+            return 2
+        executor.add_node(node)
+        try:
+            # spin_once() without a timeout: the executor then keeps its wait set between calls.
+            while rclpy.ok(context=node.context) and not getattr(node, "finished", False):
+                executor.spin_once()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        except Exception:
+            # rclpy can raise from a take that races with the shutdown of the context by SIGINT
+            if rclpy.ok(context=node.context):
+                raise
+        code = int(getattr(node, "exit_code", 0) or 0)
+    finally:
+        if node is not None:
+            close = getattr(node, "close", None)
+            if close is not None:
+                try:
+                    close()
+                except Exception as exc:  # noqa: BLE001 - shutting down: report, keep going
+                    print(f"{name}: error while closing: {exc!r}", file=sys.stderr)
+        executor.shutdown()
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code

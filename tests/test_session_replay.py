@@ -1,0 +1,480 @@
+"""ReplaySession (the replay node's per-slot state machine) without DDS: a fake port records what the
+node would publish and call, a real Coordinator + ReplayStore decide the sources and record."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from ppod_ros.algo.replay import ReplayStore
+from ppod_ros.algo.sources import Coordinator
+from ppod_ros.core.config import ReplayConfig
+from ppod_ros.core.episode import Episode
+from ppod_ros.core.protocol import ActionMsg, StepMsg
+from ppod_ros.core.sessions.replay_slots import RESET_TIMEOUT, ReplaySession, SavePolicy
+
+LOST, SLOT, RESEND = 15.0, 60.0, 2.0
+UID = 1234
+
+
+class FakePort:
+    def __init__(self, ready: bool = True):
+        self.ready = ready
+        self.published: list[tuple[int, StepMsg]] = []
+        self.resets: list[int] = []
+        self.cancelled: list[int] = []
+        self.cleared: list[int] = []
+        self.rejected: list[tuple[str, str]] = []
+        self.logs: list[tuple[str, str]] = []
+
+    def publish_step(self, slot, step):
+        self.published.append((slot, step))
+
+    def request_reset(self, slot):
+        if not self.ready:
+            return False
+        self.resets.append(slot)
+        return True
+
+    def cancel_reset(self, slot):
+        self.cancelled.append(slot)
+
+    def clear_pending(self, slot):
+        self.cleared.append(slot)
+
+    def reject(self, kind, detail):
+        self.rejected.append((kind, detail))
+
+    def log(self, level, text):
+        self.logs.append((level, text))
+
+    def keys(self):
+        return [(k, s.key) for k, s in self.published]
+
+
+class SpyCoordinator(Coordinator):
+    """The real coordinator, counting the calls the session makes."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.calls: Counter = Counter()
+
+    def observe_step(self, slot, msg):
+        self.calls["observe_step"] += 1
+        return super().observe_step(slot, msg)
+
+    def observe_action(self, slot, msg):
+        self.calls["observe_action"] += 1
+        return super().observe_action(slot, msg)
+
+
+def demo(T: int = 3) -> Episode:
+    rng = np.random.default_rng(T)
+    r = np.zeros(T)
+    r[-1] = 1.0
+    term = np.zeros(T, bool)
+    term[-1] = True
+    return Episode(
+        obs=rng.normal(size=(T + 1, 3)).astype(np.float32),
+        actions=np.arange(T, dtype=float)[:, None] + 1,
+        rewards=r,
+        terminated=term,
+        truncated=np.zeros(T, bool),
+        logps=rng.normal(size=T),
+        values=np.zeros(T + 1),
+        meta={"task": "unit"},
+    )
+
+
+def make(rho=0.0, phi=0.0, demos=(), num_slots=1, ready=True, **kw):
+    store = ReplayStore(ReplayConfig(rho=rho, phi=phi, dv_capacity=4, dr_capacity=5), seed=0)
+    for d in demos:
+        store.add_demo(d)
+    coord = SpyCoordinator(store, num_slots, seed=0, record=True)
+    port = FakePort(ready)
+    opts = dict(lost_timeout=LOST, slot_timeout=SLOT, resend_timeout=RESEND)
+    opts.update(kw)
+    sess = ReplaySession(num_slots, coord, port, now=0.0, **opts)
+    return sess, coord, store, port
+
+
+def step(t, uid=UID, reward=0.0, done=False):
+    return StepMsg(
+        episode=uid,
+        t=t,
+        obs=np.full(3, t, np.float32),
+        reward=reward,
+        terminated=done,
+        action=None if t == 0 else np.array([1.0]),
+        logp=0.0 if t == 0 else -0.5,
+    )
+
+
+def act(t, uid=UID, value=None):
+    v = 0.1 * (t + 1) if value is None else value
+    return ActionMsg(episode=uid, t=t, action=np.array([1.0]), logp=-0.5, value=v)
+
+
+def start_live(sess, port, now=1.0, uid=UID):
+    sess.learner_present(True)
+    sess.tick(now)
+    assert sess.state(0) == "resetting" and port.resets[-1] == 0
+    sess.on_reset_answer(0, True, str(uid), now)
+    assert sess.state(0) == "live" and sess.uid(0) == uid
+
+
+def warnings(port):
+    return [t for lv, t in port.logs if lv == "warning"]
+
+
+# -- live episodes ------------------------------------------------------------------------------
+def test_live_episode_from_reset_to_end_is_recorded():
+    sess, coord, store, port = make()
+    start_live(sess, port)
+    for t in range(3):
+        sess.on_step(0, step(t, reward=1.0 if t == 2 else 0.0, done=t == 2), 2.0 + t)
+        sess.on_action(0, act(t), 2.5 + t)
+        if t < 2:
+            assert coord.live_episodes == 0 and sess.state(0) == "live"
+    # the answer to the terminal step (it carries V(s_T)) ended the episode and started the next
+    assert coord.live_episodes == 1
+    assert store.stats()["dr_size"] == 1
+    ep = store.dr_episodes()[0]
+    assert ep.meta["episode_uid"] == UID and len(ep) == 2
+    assert np.allclose(ep.values, [0.1, 0.2, 0.3])
+    assert port.resets == [0, 0] and sess.state(0) == "resetting" and sess.uid(0) is None
+    assert port.published == []  # live steps are the simulator's to publish
+
+
+def test_live_episode_must_begin_at_t0():
+    sess, coord, _, port = make()
+    start_live(sess, port)
+    sess.on_step(0, step(1), 2.0)
+    assert [k for k, _ in port.rejected] == ["not_pending"]
+    assert sess.last_step(0) is None and coord.calls["observe_step"] == 0
+
+
+def test_reset_answer_from_within_request_reset():
+    sess, _, _, port = make()
+
+    def answer_now(slot):
+        sess.on_reset_answer(slot, True, "77", 1.0)
+        return True
+
+    port.request_reset = answer_now
+    sess.learner_present()
+    sess.tick(1.0)
+    assert sess.state(0) == "live" and sess.uid(0) == 77
+
+
+# -- replayed episodes ----------------------------------------------------------------------------
+def test_replayed_dr_episode_served_in_lockstep_and_restarted():
+    d = demo(T=3)
+    sess, coord, _, port = make(rho=1.0, demos=[d])
+    sess.learner_present()
+    sess.tick(1.0)
+    assert sess.state(0) == "replay" and port.resets == []
+    uid = sess.uid(0)
+    assert port.keys() == [(0, (uid, 0))] and np.array_equal(port.published[0][1].obs, d.obs[0])
+    assert sess.is_own(0, uid) and not sess.is_own(0, uid + 1) and not sess.is_own(0, UID)
+    for t in range(3):
+        assert len(port.published) == t + 1  # lockstep: nothing ahead of the answer
+        sess.on_action(0, ActionMsg(uid, t, action=np.array([9.0]), logp=-3.0, value=0.5), 2.0 + t)
+        s = port.published[-1][1]
+        assert s.key == (uid, t + 1)
+        assert s.logp == 0.0 and s.action.tolist() == d.actions[t].tolist()  # the recorded action, not ours
+        assert s.reward == d.rewards[t] and np.array_equal(s.obs, d.obs[t + 1])
+    assert port.published[-1][1].terminated and len(port.published) == 4
+    sess.on_action(0, ActionMsg(uid, 3, value=0.5), 6.0)  # the answer to the last step ends it
+    assert len(port.published) == 5
+    new = port.published[-1][1]
+    assert new.t == 0 and new.episode != uid and sess.uid(0) == new.episode
+    assert not sess.is_own(0, uid)
+    assert coord.source_counts[0]["dr"] == 2 and coord.replayed_frames == 3 and coord.live_episodes == 0
+
+
+def test_replay_resent_after_resend_timeout_and_abandoned_after_slot_timeout():
+    sess, coord, _, port = make(rho=1.0, demos=[demo()])
+    sess.learner_present()
+    sess.tick(1.0)
+    first = port.published[0][1]
+    sess.tick(1.0 + RESEND)  # not yet: strictly more than resend_timeout
+    assert len(port.published) == 1
+    sess.tick(1.0 + RESEND + 0.01)
+    assert len(port.published) == 2 and port.published[1][1] is first
+    sess.tick(1.0 + RESEND + 0.5)
+    assert len(port.published) == 2  # the resend restarted the timer
+    sess.tick(1.0 + 2 * RESEND + 0.02)
+    assert len(port.published) == 3 and sess.stats()["session/resends"] == 2
+    # an answer serves the next step and restarts the timer from there
+    sess.on_action(0, act(0, uid=first.episode), 6.0)
+    assert port.published[-1][1].key == (first.episode, 1)
+    sess.tick(6.0 + RESEND - 0.01)
+    assert len(port.published) == 4
+    # no answer at all for slot_timeout: abandoned, a new episode starts
+    sess.tick(6.0 + SLOT + 0.01)
+    assert any("abandoned" in w for w in warnings(port)) and port.cleared == [0]
+    assert port.published[-1][1].t == 0 and port.published[-1][1].episode != first.episode
+    assert coord.source_counts[0]["dr"] == 2
+
+
+def test_replay_without_resend_timeout_never_resends():
+    sess, _, _, port = make(rho=1.0, demos=[demo()], resend_timeout=0.0)
+    sess.learner_present()
+    sess.tick(1.0)
+    sess.tick(30.0)
+    assert len(port.published) == 1
+
+
+# -- stashes -----------------------------------------------------------------------------------
+def test_steps_before_the_reset_answer_are_stashed_and_replayed_in_t_order():
+    sess, coord, _, port = make()
+    sess.learner_present()
+    sess.tick(1.0)
+    for s in (step(1), step(0), step(0), step(0, uid=999)):  # out of order, a re-send, a foreign one
+        sess.on_step(0, s, 1.1)
+    assert sess.state(0) == "resetting" and coord.calls["observe_step"] == 0
+    sess.on_reset_answer(0, True, str(UID), 1.2)
+    rec = coord.recorders[0]
+    assert sess.state(0) == "live" and sess.last_step(0) == (UID, 1)
+    assert rec.uid == UID and rec.t == 1 and rec.n_aborted == 0
+    assert coord.calls["observe_step"] == 2 and sess.stats()["session/heartbeats"] == 1
+    assert port.rejected == []
+
+
+def test_only_the_last_16_stashed_steps_are_kept():
+    sess, _, _, port = make()
+    sess.learner_present()
+    sess.tick(1.0)
+    for t in range(20):
+        sess.on_step(0, step(t), 1.1)
+    sess.on_reset_answer(0, True, str(UID), 1.2)
+    # t = 0..3 were dropped, so the episode cannot begin: every kept step is rejected
+    assert len(port.rejected) == 16 and "t = 4" in port.rejected[0][1]
+
+
+def test_answers_that_overtake_their_step_are_stashed():
+    sess, coord, store, port = make()
+    sess.learner_present()
+    sess.tick(1.0)
+    sess.on_action(0, act(0, value=0.7), 1.1)  # before the reset answer and before its step
+    sess.on_reset_answer(0, True, str(UID), 1.2)
+    sess.on_step(0, step(0), 1.3)
+    assert coord.calls["observe_action"] == 1  # consumed as soon as its step came
+    sess.on_step(0, step(1), 1.4)
+    sess.on_action(0, act(2, value=0.9), 1.5)  # overtook step 2 (the terminal one)
+    assert coord.calls["observe_action"] == 1 and coord.live_episodes == 0
+    sess.on_action(0, act(1, value=0.8), 1.6)
+    sess.on_step(0, step(2, reward=1.0, done=True), 1.7)  # ... and ends the episode on arrival
+    assert coord.live_episodes == 1 and sess.state(0) == "resetting"
+    assert np.allclose(store.dr_episodes()[0].values, [0.7, 0.8, 0.9])
+
+
+def test_an_answer_overtaken_by_the_next_step_still_records_its_value():
+    sess, coord, store, port = make()
+    start_live(sess, port)
+    sess.on_step(0, step(0), 2.0)
+    sess.on_step(0, step(1, reward=1.0, done=True), 2.1)  # the sim's next step was faster than our copy of a_0
+    sess.on_action(0, act(0, value=0.4), 2.2)
+    assert coord.live_episodes == 0 and sess.state(0) == "live"
+    sess.on_action(0, act(1, value=0.6), 2.3)
+    assert coord.live_episodes == 1
+    assert np.allclose(store.dr_episodes()[0].values, [0.4, 0.6])
+
+
+def test_stash_replay_stops_when_a_stashed_answer_ends_the_episode():
+    sess, coord, _, port = make()
+    sess.learner_present()
+    sess.tick(1.0)
+    for m in (step(0), act(0), step(1, reward=1.0, done=True), act(1), step(1, reward=1.0, done=True)):
+        (sess.on_step if isinstance(m, StepMsg) else sess.on_action)(0, m, 1.1)
+    sess.on_reset_answer(0, True, str(UID), 1.2)
+    assert coord.live_episodes == 1 and sess.state(0) == "resetting"
+    # the re-sent terminal step is not fed to the next episode (it would be rejected there)
+    assert port.rejected == []
+
+
+# -- duplicates ----------------------------------------------------------------------------------
+def test_duplicates_and_resends_are_ignored():
+    sess, coord, _, port = make()
+    start_live(sess, port)
+    sess.on_step(0, step(0), 2.0)
+    sess.on_step(0, step(0), 3.0)  # the sim re-publishes its unanswered step
+    rec = coord.recorders[0]
+    assert rec.t == 0 and rec.n_aborted == 0 and coord.calls["observe_step"] == 1
+    sess.on_action(0, act(0), 3.5)
+    sess.on_action(0, act(0), 4.0)  # the learner re-sends its answer
+    assert coord.calls["observe_action"] == 1
+    sess.on_step(0, step(1, reward=1.0, done=True), 4.5)
+    sess.on_action(0, act(1), 5.0)
+    assert coord.live_episodes == 1
+    sess.on_reset_answer(0, True, "5678", 5.1)
+    sess.on_action(0, act(1), 5.2)  # a re-sent answer for the episode that is over
+    sess.on_step(0, step(1, reward=1.0, done=True), 5.3)  # and its re-published last step
+    assert coord.live_episodes == 1 and coord.source_counts[0]["live"] == 2
+    assert sess.state(0) == "live" and sess.last_step(0) is None and port.rejected == []
+
+
+def test_replay_ignores_duplicate_and_early_answers():
+    sess, _, _, port = make(rho=1.0, demos=[demo()])
+    sess.learner_present()
+    sess.tick(1.0)
+    uid = sess.uid(0)
+    sess.on_action(0, act(2, uid=uid), 1.1)  # for a step not served yet
+    assert len(port.published) == 1
+    sess.on_action(0, act(0, uid=uid), 1.2)
+    sess.on_action(0, act(0, uid=uid), 1.3)  # re-sent
+    assert [s.t for _, s in port.published] == [0, 1]
+    sess.on_step(0, port.published[-1][1], 1.4)  # our own step echoed back changes nothing
+    assert [s.t for _, s in port.published] == [0, 1] and sess.state(0) == "replay"
+
+
+# -- resets --------------------------------------------------------------------------------------
+def test_reset_timeout_cancels_and_retries():
+    sess, _, _, port = make()
+    sess.learner_present()
+    sess.tick(1.0)
+    sess.tick(1.0 + RESET_TIMEOUT)  # not yet: strictly more than the timeout
+    assert sess.state(0) == "resetting" and port.cancelled == []
+    sess.tick(1.0 + RESET_TIMEOUT + 0.01)
+    assert port.cancelled == [0] and sess.state(0) == "waiting_sim" and port.resets == [0]
+    assert any("no answer from the reset service" in w for w in warnings(port))
+    sess.on_reset_answer(0, True, str(UID), 6.1)  # the cancelled request's answer, late
+    assert sess.state(0) == "waiting_sim"
+    sess.tick(6.2)
+    assert port.resets == [0, 0] and sess.state(0) == "resetting"
+    assert sess.stats()["session/reset_timeouts"] == 1
+
+
+def test_reset_waits_for_the_service_and_retries_failures():
+    sess, _, _, port = make(ready=False)
+    sess.learner_present()
+    sess.tick(1.0)
+    sess.tick(1.1)
+    assert sess.state(0) == "waiting_sim" and port.resets == []
+    port.ready = True
+    sess.tick(1.2)
+    assert sess.state(0) == "resetting" and port.resets == [0]
+    sess.on_reset_answer(0, False, "env crashed", 1.3)
+    assert sess.state(0) == "waiting_sim" and any("env crashed" in w for w in warnings(port))
+    sess.tick(1.4)
+    sess.on_reset_answer(0, True, "not a uid", 1.5)
+    assert sess.state(0) == "waiting_sim" and any(lv == "error" for lv, _ in port.logs)
+    sess.tick(1.6)
+    sess.on_reset_answer(0, True, str(UID), 1.7)
+    assert sess.state(0) == "live" and port.resets == [0, 0, 0]
+
+
+# -- liveness ------------------------------------------------------------------------------------
+def test_heartbeat_loss_drops_the_episode_and_restarts_the_slot():
+    sess, coord, _, port = make()
+    start_live(sess, port)
+    sess.on_step(0, step(0), 2.0)
+    sess.on_action(0, act(0), 2.0)
+    for now in (10.0, 20.0):
+        sess.on_step(0, step(0), now)  # re-published: proves the source alive
+    sess.tick(20.0 + LOST - 0.1)
+    assert sess.state(0) == "live" and coord.lost_episodes == 0
+    sess.tick(20.0 + LOST + 0.1)
+    assert coord.lost_episodes == 1 and port.cleared == [0]
+    assert any("source lost" in w and "nothing heard" in w for w in warnings(port))
+    assert sess.state(0) == "resetting" and port.resets == [0, 0] and coord.source_counts[0]["live"] == 2
+
+
+def test_re_published_steps_are_heartbeats_not_progress():
+    sess, coord, _, port = make(slot_timeout=30.0)
+    start_live(sess, port)
+    sess.on_step(0, step(0), 2.0)
+    for now in np.arange(7.0, 40.0, 5.0):
+        sess.on_step(0, step(0), float(now))
+        sess.tick(float(now))
+    assert coord.lost_episodes == 1
+    assert any("no progress" in w for w in warnings(port))
+
+
+def test_without_resends_silence_is_not_loss():
+    sess, coord, _, port = make(resend_timeout=0.0)
+    start_live(sess, port)
+    sess.on_step(0, step(0), 2.0)
+    sess.tick(2.0 + LOST + 1.0)
+    assert sess.state(0) == "live" and coord.lost_episodes == 0
+    sess.tick(2.0 + SLOT + 0.1)  # slot_timeout still applies
+    assert coord.lost_episodes == 1
+
+
+# -- the learner ---------------------------------------------------------------------------------
+def test_no_episode_before_the_learner_is_there():
+    sess, coord, _, port = make(num_slots=2, save_every_s=120.0)
+    for now in (0.1, 5.0, 10.0):
+        sess.tick(now)
+    assert port.resets == [] and port.logs == [] and sess.stats()["slot0/state"] == "idle"
+    assert sum(sum(c.values()) for c in coord.source_counts) == 0
+    sess.tick(10.5)
+    sess.tick(11.0)
+    assert port.logs == [("info", "waiting for the learner (no publisher on the action topics yet)")]
+    sess.learner_present(False)
+    sess.tick(11.5)
+    assert port.resets == [] and not sess.save_due(500.0)  # nothing to save before the learner
+    sess.on_action(1, act(0), 12.0)  # any answer proves the learner is there
+    sess.tick(12.1)
+    assert port.resets == [0, 1] and sess.stats()["slot1/state"] == "resetting"
+
+
+# -- saving ---------------------------------------------------------------------------------------
+def test_save_policy_arithmetic():
+    p = SavePolicy(every_episodes=3, every_s=120.0, min_interval=10.0, now=0.0)
+    assert not p.episodes_due(2, 50.0)
+    assert not p.episodes_due(3, 9.9)  # enough episodes, too soon
+    assert p.episodes_due(3, 10.0)
+    p.mark_saved(3, 10.0)
+    assert not p.episodes_due(5, 30.0) and not p.episodes_due(6, 19.9) and p.episodes_due(6, 20.0)
+    assert not p.time_due(130.0) and p.time_due(130.01)  # strictly more than every_s
+    off = SavePolicy(every_episodes=0, every_s=0.0, now=0.0)
+    assert not off.episodes_due(10**6, 1e9) and not off.time_due(1e9)
+
+
+def run_live_episode(sess, uid, now):
+    sess.on_reset_answer(0, True, str(uid), now)
+    sess.on_step(0, step(0, uid=uid), now)
+    sess.on_action(0, act(0, uid=uid), now)
+    sess.on_step(0, step(1, uid=uid, done=True), now)
+    sess.on_action(0, act(1, uid=uid), now)
+
+
+@pytest.mark.parametrize("every_s", [0.0, 120.0])
+def test_session_save_triggers(every_s):
+    sess, coord, _, port = make(save_every_episodes=1, save_every_s=every_s)
+    sess.learner_present()
+    sess.tick(1.0)
+    run_live_episode(sess, 1, 5.0)
+    assert coord.live_episodes == 1
+    assert not sess.save_due(5.0) and not sess.save_due(20.0)  # too soon when it ended; decided then
+    run_live_episode(sess, 2, 12.0)
+    assert sess.save_due(12.0) and sess.save_due(12.5)  # held until the node saves
+    sess.mark_saved(12.5)
+    assert not sess.save_due(13.0) and sess.save_policy.saved_at_episodes == 2
+    assert sess.save_due(12.5 + 120.1) == (every_s > 0)
+
+
+# -- reporting and layering ---------------------------------------------------------------------
+def test_stats_report_every_slot():
+    sess, _, _, port = make(rho=1.0, demos=[demo()], num_slots=3)
+    assert {sess.stats()[f"slot{k}/state"] for k in range(3)} == {"idle"}
+    sess.learner_present()
+    sess.tick(1.0)
+    st = sess.stats()
+    assert [st[f"slot{k}/state"] for k in range(3)] == ["replay"] * 3
+    assert sorted(k for k, _ in port.published) == [0, 1, 2]
+
+
+def test_the_session_imports_no_ros():
+    code = (
+        "import sys, ppod_ros.core.sessions.replay_slots; "
+        "bad = [m for m in sys.modules if m.split('.')[0] == 'rclpy' or m.startswith('ppod_ros.ros')]; "
+        "assert not bad, bad"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
