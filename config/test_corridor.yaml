@@ -28,4 +28,4 @@
       rho: 0.1
       phi: 0.0
     log:
-      checkpoint_every: 0
+      checkpoint_every: 10  # a restarted learner resumes from here (cheap: a 64x64 MLP)

@@ -13,14 +13,14 @@ import sys
 import time
 
 import rclpy
+import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from ppod_ros.algo.checkpoint import load_checkpoint, save_checkpoint, set_rng_state
+from ppod_ros.algo.checkpoint import set_rng_state
 from ppod_ros.core.protocol import ActionMsg
 from ppod_ros.core.sessions.learner_batch import BatchSession
-from ppod_ros.core.sessions.pairing import StepPairer
 from ppod_ros.experiment import build
 from ppod_ros.ros import codecs as rc
 from ppod_ros.ros.params import declare_config
@@ -33,26 +33,38 @@ class LearnerNode(Node):
         super().__init__("learner_node")
         self.cfg = cfg = declare_config(self, args)
         self.exp = exp = build(cfg, shares_machine=True, log=self.get_logger().info)
-        if not exp.algo.online:
-            raise ValueError(f"algo '{cfg.algo}' trains offline on the demonstrations: use `ppod train`")
         self.n = cfg.num_envs
         self.codec = rc.ObsCodec.from_space(exp.obs_space)
         self.action_spec = rc.ActionSpec.from_space(exp.action_space)
-        self.learner = exp.learner(self.n, logger=lambda text: self.get_logger().warning(text))
-        self.learner.on_update = lambda learner: self.logger.record(learner, self.replay_status)
         self.logger = exp.run_logger(save_checkpoint=self.save_checkpoint, log_updates=True)
         self.replay_status: dict[str, float] = {}
-        if cfg.ros.resume:
-            self._resume()
+        self.offline: dict | None = None  # BC: fitted on the demonstrations here, then served for evaluation
+        if exp.algo.online:
+            self.learner = exp.learner(self.n, logger=self.get_logger().warning)
+            self.learner.on_update = lambda learner: self.logger.record(learner, self.replay_status)
+            if cfg.ros.resume:
+                self._resume()
+        else:
+            cloned, losses, n_demos = exp.cloned_policy()
+            self.learner = exp.policy_server(self.n, cloned)
+            self.offline = {"demos": n_demos, "final_bc_loss": losses[-1] if losses else float("nan")}
+            self.get_logger().info(
+                f"{cfg.algo}: fitted on {n_demos} demonstrations; evaluating "
+                f"{cfg.bc.eval_episodes} episodes through the stack"
+            )
         self.reject = LogOnce(self.get_logger())
-        self.pairer = StepPairer()
+        self.inputs = rc.StepDecoder(self.codec, self.action_spec, self.reject)
         self.encoded: dict[int, object] = {}  # slot -> the serialized action last published
         self.session = BatchSession(self.learner, self.n, cfg.ros.batch_wait, self, now=time.monotonic())
         p = cfg.ros.slot_prefix
         self.action_pub = {k: training_publisher(self, Float64MultiArray, p, k, "action") for k in range(self.n)}
         for k in range(self.n):
-            training_subscription(self, self.codec.msg_type, p, k, self.codec.kind, lambda m, k=k: self._on_obs(k, m))
-            training_subscription(self, Float64MultiArray, p, k, "step", lambda m, k=k: self._on_step(k, m))
+            training_subscription(
+                self, self.codec.msg_type, p, k, self.codec.kind, lambda m, k=k: self._offer(k, self.inputs.obs(k, m))
+            )
+            training_subscription(
+                self, Float64MultiArray, p, k, "step", lambda m, k=k: self._offer(k, self.inputs.record(k, m))
+            )
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", qos("diagnostics"))
         self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, qos("diagnostics"))
         if cfg.ros.diagnostics_period > 0:
@@ -61,8 +73,7 @@ class LearnerNode(Node):
         self._flush.cancel()
         self.exit_code = 0
         self.get_logger().info(
-            f"{cfg.algo} on {cfg.env_id}: {self.n} slots, {self.learner.total_frames} frames "
-            f"(at {self.learner.frames}), "
+            f"{cfg.algo} on {cfg.env_id}: {self.n} slots, {cfg.total_frames} frames (at {self.learner.frames}), "
             f"model {type(self.learner.model).__name__}, run_dir {cfg.run_dir}"
         )
 
@@ -83,23 +94,7 @@ class LearnerNode(Node):
         self._flush.cancel()
 
     # -- callbacks ------------------------------------------------------------------------------
-    def _on_obs(self, k: int, msg) -> None:
-        try:
-            uid, t, obs = self.codec.decode(msg)
-        except rc.MessageError as exc:
-            self.reject(exc.kind, f"slot {k} {self.codec.topic}: {exc.detail}")
-            return
-        step = self.pairer.add_obs(k, uid, t, obs)
-        if step is not None:
-            self.session.offer(k, step, time.monotonic())
-
-    def _on_step(self, k: int, msg) -> None:
-        try:
-            rec = rc.decode_step(msg, self.action_spec)
-        except rc.MessageError as exc:
-            self.reject(exc.kind, f"slot {k} step: {exc.detail}")
-            return
-        step = self.pairer.add_record(k, rec)
+    def _offer(self, k: int, step) -> None:
         if step is not None:
             self.session.offer(k, step, time.monotonic())
 
@@ -115,22 +110,18 @@ class LearnerNode(Node):
 
     # -- checkpoints ----------------------------------------------------------------------------
     def save_checkpoint(self):
-        gail = self.learner.reward_transform
-        extra = {"gail": gail.state_dict()} if gail is not None else {}
-        return save_checkpoint(self.exp.checkpoint_path, self.learner, self.logger.history, **extra)
+        if self.offline is not None:
+            return torch.save({"model": self.learner.model.state_dict()}, self.exp.run_dir / "bc_model.pt")
+        return self.exp.save_checkpoint(self.learner, self.logger.history)
 
     def _resume(self) -> None:
-        path = self.exp.checkpoint_path
-        if not path.exists():
-            self.get_logger().info(f"ros.resume: no checkpoint at {path}, starting fresh")
+        state = self.exp.load_checkpoint(self.learner, self.logger.history)
+        if state is None:
+            self.get_logger().info(f"ros.resume: no checkpoint at {self.exp.checkpoint_path}, starting fresh")
             return
-        state = load_checkpoint(path, self.learner)
         set_rng_state(state["rng"])
-        self.logger.history[:] = list(state.get("history", []))
-        if self.learner.reward_transform is not None and "gail" in state:
-            self.learner.reward_transform.load_state_dict(state["gail"])
         self.learner.drop_in_flight()  # episodes restart: steps of the previous process are dropped
-        self.get_logger().info(f"resumed from {path} at {self.learner.frames} frames")
+        self.get_logger().info(f"resumed from {self.exp.checkpoint_path} at {self.learner.frames} frames")
 
     # -- reporting ------------------------------------------------------------------------------
     def stats(self) -> dict:
@@ -144,17 +135,20 @@ class LearnerNode(Node):
     def _publish_diagnostics(self, final: bool = False) -> None:
         if rclpy.ok(context=self.context):
             s = self.stats()
-            text = f"{s['frames']}/{self.learner.total_frames} frames, {s['fps']:.0f} fps" + (", done" if final else "")
+            text = f"{s['frames']} frames, {s['fps']:.0f} fps" + (", done" if final else "")
             self.diag_pub.publish(diagnostic_array(self, f"ppod/{self.get_name()}", text, s))
 
     def close(self) -> None:
         try:
             if self.learner.done:
+                what = "frame budget reached" if self.offline is None else "evaluation done"
                 self.get_logger().info(
-                    f"frame budget reached: {self.learner.frames} frames, {self.learner.updates} updates"
+                    f"{what}: {self.learner.frames} frames, {self.learner.stats()['updates']} updates"
                 )
                 self.save_checkpoint()
                 summary = dict(self.learner.stats())
+                if self.offline is not None:
+                    summary.update(self.offline, **self.learner.results())
                 summary.update({f"replay/{k}": v for k, v in self.replay_status.items()})
                 summary["steps_in"] = self.session.steps_in
                 summary["wall_s"] = self.session.elapsed(time.monotonic())  # from the first step

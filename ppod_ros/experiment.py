@@ -25,13 +25,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
-import torch
 
-from ppod_ros.algo.learner import Learner
 from ppod_ros.algo.replay import INDEX_NAME, ReplayStore
 from ppod_ros.algo.sources import Coordinator
 from ppod_ros.core.config import Config, ConfigError, effective_replay
@@ -39,13 +37,11 @@ from ppod_ros.core.episode import Episode
 from ppod_ros.core.registry import Algorithm, algorithm
 from ppod_ros.io.bags import EpisodeFileError, read_episode
 
+if TYPE_CHECKING:  # torch is imported by the parts that use it: the sim and replay nodes never load it
+    from ppod_ros.algo.bc import PolicyServer
+    from ppod_ros.algo.learner import Learner
+
 Log = Callable[[str], None]
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)
-    torch.manual_seed(seed)
 
 
 def torch_threads(cfg: Config, obs_space: gym.spaces.Space, shares_machine: bool) -> int | None:
@@ -69,7 +65,12 @@ def make_env(cfg: Config) -> gym.Env:
     """``gymnasium.make`` of the configured env (the project's ids registered first)."""
     import ppod_ros.envs  # noqa: F401  (registers the project's env ids)
 
-    return gym.make(cfg.env_id, **cfg.env_kwargs)
+    try:
+        return gym.make(cfg.env_id, **cfg.env_kwargs)
+    except gym.error.Error as exc:  # an unknown id or version: one line, not gymnasium's traceback
+        raise ConfigError(f"env_id '{cfg.env_id}': {exc}") from None
+    except TypeError as exc:  # a keyword the env does not take
+        raise ConfigError(f"env_kwargs {cfg.env_kwargs} for '{cfg.env_id}': {exc}") from None
 
 
 def demo_bags(demo_dir: str) -> list[Path]:
@@ -88,10 +89,13 @@ class Experiment:
 
     cfg: Config
     algo: Algorithm
-    obs_space: gym.spaces.Box
+    obs_space: gym.spaces.Space
     action_space: gym.spaces.Space
     log: Log = print
+    shares_machine: bool = False
+    seed_torch: bool = True
     _demos: list[Episode] | None = field(default=None, repr=False)
+    _torch_ready: bool = field(default=False, repr=False)
 
     # -- parts ---------------------------------------------------------------------------------
     def env(self) -> gym.Env:
@@ -113,10 +117,10 @@ class Experiment:
             except EpisodeFileError as exc:
                 self.log(f"rejected demonstration: {exc}")
                 continue
-            if tuple(ep.obs.shape[1:]) != tuple(self.obs_space.shape):
+            if tuple(ep.obs.shape[1:]) != tuple(self.obs_space.shape or ()):
                 self.log(
                     f"rejected demonstration {f}: observations {tuple(ep.obs.shape[1:])}, "
-                    f"the env has {tuple(self.obs_space.shape)}"
+                    f"the env has {tuple(self.obs_space.shape or ())}"
                 )
                 continue
             out.append(ep)
@@ -142,7 +146,11 @@ class Experiment:
             for ep in self.demos():
                 store.add_demo(ep)
         if self.algo.needs_demos and not store.demos():
-            raise ConfigError(f"algo {self.algo.name} needs demonstrations (demo_dir)")
+            where = f"no usable bag in demo_dir '{self.cfg.demo_dir}'" if self.cfg.demo_dir else "demo_dir is empty"
+            raise ConfigError(
+                f"algo {self.algo.name} learns from demonstrations, but {where} "
+                f"(make them with `ppod demos make`, or use algo ppo)"
+            )
         return store
 
     def coordinator(self, store: ReplayStore, num_slots: int, seed: int | None = None) -> Coordinator:
@@ -156,8 +164,25 @@ class Experiment:
             add_successes=cfg.replay.add_successes,
         )
 
+    def _torch(self) -> None:
+        """Seed torch and set its threads, once, before the first part that uses it (nothing before
+        touches torch's RNG, so the stream is the one a seed at start would give)."""
+        if self._torch_ready:
+            return
+        import torch
+
+        if self.seed_torch:
+            torch.manual_seed(self.cfg.seed)
+        n = torch_threads(self.cfg, self.obs_space, self.shares_machine)
+        if n is not None:
+            torch.set_num_threads(n)
+        self._torch_ready = True
+
     def learner(self, num_slots: int, logger: Log | None = None) -> Learner:
         """The policy, rollout storage and update; for GAIL with the discriminator's reward wired in."""
+        from ppod_ros.algo.learner import Learner
+
+        self._torch()
         cfg = self.cfg
         learner = Learner(
             self.obs_space,
@@ -173,6 +198,24 @@ class Experiment:
             learner.reward_transform = self._gail_reward(learner)
         return learner
 
+    def cloned_policy(self, logger: Log | None = None) -> tuple[Learner, list[float], int]:
+        """BC: a policy fitted on the demonstrations only; returns it (in a one-slot learner, for
+        its model and frame stack), the loss per minibatch and the number of demonstrations."""
+        from ppod_ros.algo.bc import fit_bc
+
+        demos = self.store().demos()
+        learner = self.learner(1, logger=logger)
+        b = self.cfg.bc
+        return learner, fit_bc(learner, demos, b.epochs, b.lr, b.batch_size, self.cfg.seed), len(demos)
+
+    def policy_server(self, num_slots: int, learner: Learner) -> PolicyServer:
+        """A fixed policy served through the step protocol for ``bc.eval_episodes`` episodes."""
+        from ppod_ros.algo.bc import PolicyServer
+
+        return PolicyServer(
+            learner.model, learner.k, num_slots, self.cfg.bc.eval_episodes, self.cfg.replay.success_threshold
+        )
+
     def _gail_reward(self, learner: Learner):
         from ppod_ros.algo.bc import demo_sequences
         from ppod_ros.algo.gail import Discriminator, GailReward
@@ -185,6 +228,29 @@ class Experiment:
         return GailReward(
             disc, np.concatenate([o for o, _ in seqs]), np.concatenate([a for _, a in seqs]), self.cfg.gail
         )
+
+    def save_checkpoint(self, learner: Learner, history: list, world: bytes | None = None) -> Path:
+        """``run_dir/checkpoint.pt``: the learner, every RNG, the history, GAIL's discriminator and,
+        in process, the pickled running world when it can be pickled."""
+        from ppod_ros.algo.checkpoint import save_checkpoint
+
+        gail = learner.reward_transform
+        extra = {"gail": gail.state_dict()} if gail is not None else {}
+        return save_checkpoint(self.checkpoint_path, learner, history, world, **extra)
+
+    def load_checkpoint(self, learner: Learner, history: list) -> dict | None:
+        """Restore the learner, GAIL's discriminator and ``history`` (in place) from
+        ``run_dir/checkpoint.pt``; ``None`` if there is none. The RNGs are the caller's to restore
+        (``set_rng_state(state["rng"])``) once everything else is rebuilt."""
+        from ppod_ros.algo.checkpoint import load_checkpoint
+
+        if not self.checkpoint_path.exists():
+            return None
+        state = load_checkpoint(self.checkpoint_path, learner)
+        history[:] = list(state.get("history", []))
+        if learner.reward_transform is not None and "gail" in state:
+            learner.reward_transform.load_state_dict(state["gail"])
+        return state
 
     def run_logger(self, save_checkpoint: Callable[[], Any] | None = None, log_updates: bool = False) -> RunLogger:
         return RunLogger(self, save_checkpoint=save_checkpoint, log_updates=log_updates)
@@ -204,20 +270,36 @@ class Experiment:
 
 
 def build(cfg: Config, *, shares_machine: bool = False, log: Log = print, seed: bool = True) -> Experiment:
-    """The experiment for ``cfg``: seeds every RNG, sets the torch threads and reads the env's
-    spaces (one env made and closed). ``shares_machine``: this process runs beside other processes
-    of the stack (a node)."""
+    """The experiment for ``cfg``: seeds Python's and numpy's RNGs (torch's, and its threads, when
+    the first part that uses torch is made) and reads the env's spaces (one env made and closed).
+    ``shares_machine``: this process runs beside other processes of the stack (a node)."""
     if seed:
-        seed_everything(cfg.seed)
+        random.seed(cfg.seed)
+        np.random.seed(cfg.seed)
     env = make_env(cfg)
     try:
         obs_space, action_space = env.observation_space, env.action_space
     finally:
         env.close()
-    n = torch_threads(cfg, obs_space, shares_machine)
-    if n is not None:
-        torch.set_num_threads(n)
-    return Experiment(cfg, algorithm(cfg.algo), obs_space, action_space, log)  # type: ignore[arg-type]
+    return Experiment(
+        cfg,
+        algorithm(cfg.algo),
+        obs_space,
+        action_space,
+        log,
+        shares_machine=shares_machine,
+        seed_torch=seed,
+    )
+
+
+def preflight(cfg: Config, log: Log = print) -> None:
+    """What a whole stack needs, checked before any node starts (the launcher): the env can be
+    made, and the algorithm finds the demonstrations it needs, for this task and observation shape.
+    Raises :class:`ConfigError` with one line naming the problem."""
+    exp = build(cfg, seed=False, log=log)
+    exp.store()
+    if exp.algo.reward == "gail":
+        exp.learner(1)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -22,7 +22,7 @@ import sys
 import time
 from pathlib import Path
 
-from ppod_ros.algo.checkpoint import load_checkpoint, save_checkpoint, set_rng_state
+from ppod_ros.algo.checkpoint import set_rng_state
 from ppod_ros.algo.learner import Learner
 from ppod_ros.algo.sources import LiveSlot, ReplaySlot
 from ppod_ros.core.config import Config, ConfigError, add_override_arguments, load_config, overrides_from_args
@@ -44,7 +44,11 @@ class Trainer:
         self.lives = [LiveSlot(env, seed=cfg.seed * 1000 + i) for i, env in enumerate(self.envs)]
         self.sources: list = [None] * self.n
         self.msgs: dict = {}
-        self.logger = self.exp.run_logger(save_checkpoint=self.save_checkpoint)
+        # A checkpoint is due after an update, but it is written at the top of the next loop turn:
+        # inside the update the learner has answered steps the loop has not passed on yet, and a
+        # world pickled there would resume with steps the learner already answered.
+        self._checkpoint_due = False
+        self.logger = self.exp.run_logger(save_checkpoint=self._request_checkpoint)
         self._progress = None
 
     # -- episodes ---------------------------------------------------------------------------
@@ -69,7 +73,15 @@ class Trainer:
         self._open_progress()
         try:
             while not self.learner.done:
+                if self._checkpoint_due:
+                    self._checkpoint_due = False
+                    self.save_checkpoint()
                 actions = self.learner.act(self.msgs)
+                if not actions:  # in process every step is answered, held ones by the update
+                    raise RuntimeError(
+                        f"the learner answered none of the {len(self.msgs)} pending steps "
+                        f"(rejected: {self.learner.rejected}); the run cannot go on"
+                    )
                 msgs = {}
                 for slot, a in actions.items():
                     self.coord.observe_action(slot, a)
@@ -145,25 +157,23 @@ class Trainer:
             self._progress = None
 
     # -- checkpoints ------------------------------------------------------------------------
+    def _request_checkpoint(self) -> None:
+        self._checkpoint_due = True
+
     def save_checkpoint(self) -> Path:
+        """The learner, the store and (when picklable) the running world, at a point where the
+        pending steps ``msgs`` are exactly the ones the learner expects next."""
         self.store.save(self.exp.store_dir)
         try:
             world = pickle.dumps((self.envs, self.lives, self.sources, self.coord, self.msgs))
         except Exception:  # noqa: BLE001 - envs with C handles (Box2D, PyBullet) cannot be pickled
             world = None
-        gail = self.learner.reward_transform
-        extra = {"gail": gail.state_dict()} if gail is not None else {}
-        return save_checkpoint(self.exp.checkpoint_path, self.learner, self.logger.history, world, **extra)
+        return self.exp.save_checkpoint(self.learner, self.logger.history, world)
 
     def load_checkpoint(self) -> None:
-        path = self.exp.checkpoint_path
-        if not path.exists():
-            raise ConfigError(f"--resume: no checkpoint at {path}")
-        state = load_checkpoint(path, self.learner)
-        self.logger.history[:] = list(state.get("history", []))
-        gail = self.learner.reward_transform
-        if gail is not None and "gail" in state:
-            gail.load_state_dict(state["gail"])
+        state = self.exp.load_checkpoint(self.learner, self.logger.history)
+        if state is None:
+            raise ConfigError(f"--resume: no checkpoint at {self.exp.checkpoint_path}")
         if state["world"] is not None:
             self.envs, self.lives, self.sources, self.coord, self.msgs = pickle.loads(state["world"])
             self.store = self.coord.store
@@ -179,28 +189,21 @@ def train_bc(cfg: Config, log=print) -> dict:
     """Behaviour cloning on the demonstrations only, then an evaluation on the live env."""
     import torch
 
-    from ppod_ros.algo.bc import evaluate_policy, fit_bc
+    from ppod_ros.algo.bc import evaluate_policy
 
     exp = build(cfg, log=log)
-    demos = exp.store().demos()
-    env = exp.env()
-    learner = exp.learner(1)
     t0 = time.perf_counter()
-    b = cfg.bc
-    losses = fit_bc(learner, demos, b.epochs, b.lr, b.batch_size, cfg.seed)
+    learner, losses, n_demos = exp.cloned_policy()
     res = evaluate_policy(
-        learner, env, b.eval_episodes, seed=10_000 + cfg.seed, success_threshold=cfg.replay.success_threshold
+        learner, exp.env(), cfg.bc.eval_episodes, seed=10_000 + cfg.seed, success_threshold=cfg.replay.success_threshold
     )
     res.update(
-        demos=len(demos),
-        final_bc_loss=losses[-1] if losses else float("nan"),
-        wall_s=time.perf_counter() - t0,
-        frames=0,
+        demos=n_demos, final_bc_loss=losses[-1] if losses else float("nan"), wall_s=time.perf_counter() - t0, frames=0
     )
     exp.run_dir.mkdir(parents=True, exist_ok=True)
     torch.save({"model": learner.model.state_dict()}, exp.run_dir / "bc_model.pt")
     (exp.run_dir / "summary.json").write_text(json.dumps(res, indent=2))
-    log(f"BC on {len(demos)} demos: success {res['success_rate']:.2f}, return {res['mean_return']:.3f}")
+    log(f"BC on {n_demos} demos: success {res['success_rate']:.2f}, return {res['mean_return']:.3f}")
     return res
 
 

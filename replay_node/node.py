@@ -17,17 +17,15 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
-from std_srvs.srv import Trigger
 
 from ppod_ros.algo.replay import BackgroundSaver
 from ppod_ros.core.protocol import StepMsg
-from ppod_ros.core.sessions.pairing import StepPairer
 from ppod_ros.core.sessions.replay_slots import ReplaySession
 from ppod_ros.experiment import build
 from ppod_ros.ros import codecs as rc
 from ppod_ros.ros.params import declare_config
-from ppod_ros.ros.runtime import LogOnce, diagnostic_array, shutdown_logger, spin_node
-from ppod_ros.ros.topics import qos, slot_topic, training_publisher, training_subscription
+from ppod_ros.ros.runtime import LogOnce, ResetClients, diagnostic_array, shutdown_logger, spin_node
+from ppod_ros.ros.topics import StepPublishers, qos, training_subscription
 
 
 class ReplayNode(Node):
@@ -41,7 +39,9 @@ class ReplayNode(Node):
         self.store = exp.store(resume=ros.resume)
         self.coord = exp.coordinator(self.store, self.n)
         self.reject = LogOnce(self.get_logger())
-        self.pairer = StepPairer()
+        self.inputs = rc.StepDecoder(
+            self.codec, self.action_spec, self.reject, skip=lambda k, uid: self.session.is_own(k, uid)
+        )
         self.session = ReplaySession(
             self.n,
             self.coord,
@@ -53,17 +53,20 @@ class ReplayNode(Node):
             save_every_s=ros.save_every_s,
             now=time.monotonic(),
         )
-        self.futures: dict[int, object] = {}
-        self.encoded: dict[int, tuple] = {}  # slot -> (key, obs bytes, step bytes) last served
         self.saver = BackgroundSaver(self.store, exp.store_dir, on_error=self.get_logger().error)
-        p, kind = ros.slot_prefix, self.codec.kind
-        self.obs_pub = {k: training_publisher(self, self.codec.msg_type, p, k, kind) for k in range(self.n)}
-        self.step_pub = {k: training_publisher(self, Float64MultiArray, p, k, "step") for k in range(self.n)}
-        self.reset_cli = {k: self.create_client(Trigger, slot_topic(p, k, "reset")) for k in range(self.n)}
+        p, slots = ros.slot_prefix, range(self.n)
+        self.out = StepPublishers(self, self.codec, p, slots)
+        self.resets = ResetClients(
+            self, p, slots, lambda k, ok, text: self.session.on_reset_answer(k, ok, text, time.monotonic())
+        )
         self.action_sub = {}
-        for k in range(self.n):
-            training_subscription(self, self.codec.msg_type, p, k, kind, lambda m, k=k: self._on_obs(k, m))
-            training_subscription(self, Float64MultiArray, p, k, "step", lambda m, k=k: self._on_step(k, m))
+        for k in slots:
+            training_subscription(
+                self, self.codec.msg_type, p, k, self.codec.kind, lambda m, k=k: self._on_step(k, self.inputs.obs(k, m))
+            )
+            training_subscription(
+                self, Float64MultiArray, p, k, "step", lambda m, k=k: self._on_step(k, self.inputs.record(k, m))
+            )
             self.action_sub[k] = training_subscription(
                 self, Float64MultiArray, p, k, "action", lambda m, k=k: self._on_action(k, m)
             )
@@ -80,75 +83,29 @@ class ReplayNode(Node):
 
     # -- the session's port ---------------------------------------------------------------------
     def publish_step(self, slot: int, step: StepMsg) -> None:
-        enc = self.encoded.get(slot)
-        if enc is None or enc[0] != step.key:  # a re-send publishes the bytes it kept
-            enc = (
-                step.key,
-                self.codec.encode(step.episode, step.t, step.obs, raw=True),
-                rc.encode_step(step, raw=True),
-            )
-            self.encoded[slot] = enc
-        self.obs_pub[slot].publish(enc[1])
-        self.step_pub[slot].publish(enc[2])
+        self.out.publish(slot, step)
 
     def request_reset(self, slot: int) -> bool:
-        cli = self.reset_cli[slot]
-        if not cli.service_is_ready():
-            return False
-        fut = self.futures[slot] = cli.call_async(Trigger.Request())
-        fut.add_done_callback(lambda f, k=slot: self._on_reset_done(k, f))
-        return True
+        return self.resets.request(slot)
 
     def cancel_reset(self, slot: int) -> None:
-        fut = self.futures.pop(slot, None)
-        if fut is not None:
-            self.reset_cli[slot].remove_pending_request(fut)
+        self.resets.cancel(slot)
 
     def clear_pending(self, slot: int) -> None:
-        self.pairer.clear(slot)
+        self.inputs.pairer.clear(slot)
 
     def log(self, level: str, text: str) -> None:
         getattr(self.get_logger(), level)(text)
 
     # -- callbacks ------------------------------------------------------------------------------
-    def _on_reset_done(self, k: int, fut) -> None:
-        if self.futures.get(k) is not fut:
-            return  # the answer of a request cancelled meanwhile
-        del self.futures[k]
-        try:
-            r = fut.result()
-            self.session.on_reset_answer(k, r.success, r.message, time.monotonic())
-        except Exception as exc:  # noqa: BLE001 - a failed call is retried like a refused one
-            self.session.on_reset_answer(k, False, f"reset failed: {exc!r}", time.monotonic())
-
-    def _decoded(self, k: int, msg, decode, what: str):
-        key = rc.peek_key(msg, image=what == "image")
-        if key is not None and self.session.is_own(k, int(key[0])):
-            return None  # a replayed step of ours coming back
-        try:
-            return decode(msg)
-        except rc.MessageError as exc:
-            self.reject(exc.kind, f"slot {k} {what}: {exc.detail}")
-            return None
-
-    def _on_obs(self, k: int, msg) -> None:
-        d = self._decoded(k, msg, self.codec.decode, self.codec.kind)
-        step = None if d is None else self.pairer.add_obs(k, *d)
-        if step is not None:
-            self.session.on_step(k, step, time.monotonic())
-
-    def _on_step(self, k: int, msg) -> None:
-        rec = self._decoded(k, msg, lambda m: rc.decode_step(m, self.action_spec), "step")
-        step = None if rec is None else self.pairer.add_record(k, rec)
+    def _on_step(self, k: int, step) -> None:
         if step is not None:
             self.session.on_step(k, step, time.monotonic())
 
     def _on_action(self, k: int, msg) -> None:
-        try:
-            a = rc.decode_action(msg, self.action_spec)
-        except rc.MessageError as exc:
-            self.session.learner_present()
-            self.reject(exc.kind, f"slot {k} action: {exc.detail}")
+        a = self.inputs.action(k, msg)
+        if a is None:
+            self.session.learner_present()  # malformed, but the learner is there
             return
         self.session.on_action(k, a, time.monotonic())
 

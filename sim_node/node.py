@@ -28,7 +28,7 @@ from ppod_ros.experiment import build
 from ppod_ros.ros import codecs as rc
 from ppod_ros.ros.params import declare_config
 from ppod_ros.ros.runtime import LogOnce, diagnostic_array, spin_node
-from ppod_ros.ros.topics import qos, slot_topic, training_publisher, training_subscription
+from ppod_ros.ros.topics import StepPublishers, qos, slot_topic, training_subscription
 
 
 class SimNode(Node):
@@ -57,10 +57,8 @@ class SimNode(Node):
             twist_to_action=twist_to_action,
         )
         self.reject = LogOnce(self.get_logger())
-        self.last_pub: dict[int, tuple] = {}  # slot -> encoded (obs, step) last published
         p, kind = ros.slot_prefix, self.codec.kind
-        self.obs_pub = {k: training_publisher(self, self.codec.msg_type, p, k, kind) for k in lives}
-        self.step_pub = {k: training_publisher(self, Float64MultiArray, p, k, "step") for k in lives}
+        self.out = StepPublishers(self, self.codec, p, lives)
         self.preview_pub = {}
         for k in lives:
             self.create_service(Trigger, slot_topic(p, k, "reset"), lambda req, resp, k=k: self._on_reset(k, resp))
@@ -91,11 +89,7 @@ class SimNode(Node):
 
     # -- the session's port -------------------------------------------------------------------
     def publish(self, slot: int, step: StepMsg) -> None:
-        # observation first: a receiver that pairs by key gets the record as the second half
-        msgs = (self.codec.encode(step.episode, step.t, step.obs, raw=True), rc.encode_step(step, raw=True))
-        self.obs_pub[slot].publish(msgs[0])
-        self.step_pub[slot].publish(msgs[1])
-        self.last_pub[slot] = msgs
+        self.out.publish(slot, step)
 
     # -- callbacks ----------------------------------------------------------------------------
     def _on_action(self, k: int, msg) -> None:
@@ -123,14 +117,13 @@ class SimNode(Node):
 
     def _resend_tick(self) -> None:
         for k in self.session.resend_due(time.monotonic()):
-            obs_msg, step_msg = self.last_pub[k]
-            self.obs_pub[k].publish(obs_msg)
-            self.step_pub[k].publish(step_msg)
+            self.out.republish(k)
 
     def _preview_tick(self) -> None:
         for k, pub in self.preview_pub.items():
-            if k in self.last_pub and pub.get_subscription_count() > 0:
-                pub.publish(self.last_pub[k][0])
+            obs_msg = self.out.last_obs(k)
+            if obs_msg is not None and pub.get_subscription_count() > 0:
+                pub.publish(obs_msg)
 
     def _publish_diagnostics(self) -> None:
         s = self.session.stats(time.monotonic() - self._t0)

@@ -4,13 +4,14 @@ same config, and both honour the same keys (``replay.add_successes: false`` keep
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
 from ppod_ros.algo.replay import ReplayStore
-from ppod_ros.core.config import load_config
+from ppod_ros.core.config import ConfigError, load_config
 from ppod_ros.core.registry import ALGORITHMS
 from ppod_ros.experiment import build
 from ppod_ros.trainer import train
@@ -20,6 +21,7 @@ CONFIG = REPO / "config" / "test_corridor.yaml"
 DEMOS = REPO / "ppod_ros" / "data" / "demos" / "corridor"
 SMALL = ["ppo.num_steps=64", "num_envs=4", "log.tensorboard=false", "log.progress=false", f"demo_dir={DEMOS}"]
 ONLINE = [name for name, a in ALGORITHMS.items() if a.online]
+OFFLINE = [name for name, a in ALGORITHMS.items() if not a.online]
 
 
 def _cfg(tmp_path: Path, algo: str, *extra: str):
@@ -88,6 +90,43 @@ def test_every_online_algorithm_trains_over_ros(node_procs, ros_domain, tmp_path
 
 
 @pytest.mark.ros
+@pytest.mark.parametrize("algo", OFFLINE)
+def test_every_offline_algorithm_is_evaluated_over_ros(node_procs, ros_domain, tmp_path, algo):
+    """BC fits on the demonstrations in the learner node, then its policy drives the simulator
+    through the stack for bc.eval_episodes episodes, like ``ppod train``'s evaluation."""
+    run_dir = tmp_path / "run"
+    launch = node_procs(
+        [
+            sys.executable,
+            "-m",
+            "ppod_ros.tools.cli",
+            "launch",
+            str(CONFIG),
+            "--domain-id",
+            str(ros_domain),
+            "--run-dir",
+            str(run_dir),
+            "--no-color",
+            "--set",
+            f"algo={algo}",
+            "--set",
+            "bc.epochs=20",
+            "--set",
+            "bc.eval_episodes=6",
+            *(a for o in SMALL for a in ("--set", o)),
+        ],
+        name="launch",
+        ros_args=False,
+    )
+    launch.wait_for_output("evaluation done", 240)
+    assert launch.proc.wait(60) == 0
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["demos"] == 1 and summary["episodes"] == 6, summary
+    assert summary["frames"] > 0 and 0.0 <= summary["success_rate"] <= 1.0
+    assert (run_dir / "bc_model.pt").exists()
+
+
+@pytest.mark.ros
 def test_add_successes_false_keeps_dr_at_the_demos_over_ros(node_procs, ros_domain, tmp_path):
     run_dir = tmp_path / "run"
     launch = node_procs(
@@ -119,3 +158,71 @@ def test_add_successes_false_keeps_dr_at_the_demos_over_ros(node_procs, ros_doma
     store = ReplayStore.load(run_dir / "replay")
     assert summary["replay/success_rate"] > 0  # live successes happened, and none of them joined D_R
     assert len(store.dr_episodes()) == len(store.demos()) == 1
+
+
+def test_demos_default_dir_is_the_shipped_data():
+    from ppod_ros.tools.demos import default_dir
+
+    assert default_dir("corridor") == DEMOS and any(DEMOS.glob("*.mcap"))
+
+
+def test_resume_with_nothing_saved_starts_from_the_demos(tmp_path):
+    """A replay node killed during its first save leaves episodes but no index: resuming starts
+    from the demonstrations instead of refusing to start."""
+    exp = build(_cfg(tmp_path, "ppod"))
+    (exp.store_dir / "episodes").mkdir(parents=True)
+    (exp.store_dir / "episodes" / ".ep00000001_r0000.mcap.tmp-1").write_bytes(b"half a bag")
+    store = exp.store(resume=True)
+    assert len(store.demos()) == 1 and len(store.dr_episodes()) == 1
+
+
+@pytest.mark.parametrize("algo", ["ppod", "ppo_bc", "gail", "bc"])
+def test_an_algorithm_that_learns_from_demos_refuses_to_start_without_usable_ones(tmp_path, algo):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (tmp_path / "corrupt").mkdir()
+    (tmp_path / "corrupt" / "demo_000.mcap").write_bytes(b"\x89MCAP0\r\nnot a bag")
+    for demo_dir in (empty, tmp_path / "corrupt", ""):
+        cfg = load_config(CONFIG, [f"algo={algo}", f"run_dir={tmp_path / 'run'}", f"demo_dir={demo_dir}"])
+        with pytest.raises(ConfigError, match="demonstrations"):
+            exp = build(cfg)
+            exp.store()
+            exp.learner(1)
+
+
+def test_vanilla_ppo_runs_without_demos(tmp_path):
+    cfg = load_config(CONFIG, ["algo=ppo", f"run_dir={tmp_path}", "demo_dir=", "total_frames=512", *SMALL[:4]])
+    assert train(cfg)["frames"] == 512
+
+
+def test_every_shipped_config_checkpoints():
+    for f in sorted((REPO / "config").glob("*.yaml")):
+        assert load_config(f).log.checkpoint_every > 0, f.name  # a restarted learner must not start over
+
+
+def _cli(*args, timeout=120):
+    return subprocess.run(
+        [sys.executable, "-m", "ppod_ros.tools.cli", *args], capture_output=True, text=True, timeout=timeout
+    )
+
+
+@pytest.mark.parametrize("command", ["train", "launch"])
+def test_bad_input_is_one_line_and_exit_2_before_anything_starts(tmp_path, command):
+    for override, needle in (
+        ("env_id=ppod_ros/NoSuchEnv-v0", "NoSuchEnv"),
+        (f"demo_dir={tmp_path / 'missing'}", "is not a folder"),
+    ):
+        r = _cli(
+            command,
+            str(CONFIG),
+            "--run-dir",
+            str(tmp_path / "run"),
+            "--set",
+            override,
+            *(["--no-progress"] if command == "train" else ["--domain-id", "199"]),
+        )
+        assert r.returncode == 2, r.stdout + r.stderr
+        assert needle in r.stderr and "Traceback" not in r.stderr + r.stdout, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+        if command == "launch":
+            assert "started" not in r.stdout  # no node was started

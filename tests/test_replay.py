@@ -335,7 +335,7 @@ def test_save_load_roundtrip(tmp_path):
 
 
 def test_save_is_incremental_and_cleans_up(tmp_path, monkeypatch):
-    import ppod_ros.algo.replay as replay
+    import ppod_ros.algo.replay.persistence as replay  # where the bags are written
 
     st = filled_store()
     d = tmp_path / "r"

@@ -303,7 +303,8 @@ def test_parameters_markdown_has_one_row_per_parameter():
     assert names == [p.name for p in parameters()]  # one row per leaf, in declaration order
     assert {f"ros.{f.name}" for f in dataclasses.fields(RosConfig)} <= set(names)  # every ros.* field
     for p, row in zip(parameters(), rows):
-        assert p.doc and p.doc in row  # with its one-line description
+        escaped = p.doc.replace("|", "\\|").replace("<", "&lt;").replace(">", "&gt;")  # Markdown-safe
+        assert p.doc and escaped in row  # with its one-line description
 
 
 def test_docs_tables_are_current():
@@ -314,7 +315,8 @@ def test_docs_tables_are_current():
     from ppod_ros.ros import topics
     from ppod_ros.ros.params import parameters_markdown
 
-    doc = (Path(__file__).resolve().parents[1] / "docs" / "ros.md").read_text()
-    assert topics.markdown() in doc
-    ros_rows = [line for line in parameters_markdown().splitlines() if line.startswith("| `ros.")]
-    assert ros_rows and all(row in doc for row in ros_rows)
+    root = Path(__file__).resolve().parents[1]
+    for name in ("docs/ros.md", "README.md"):  # `python -m ppod_ros.ros.topics --write-docs README.md docs/ros.md`
+        doc = (root / name).read_text()
+        assert topics.markdown() in doc, name
+        assert parameters_markdown() in doc, name

@@ -4,6 +4,11 @@ The learning checks are seeded and sized so that their outcome is certain with m
 2-core machines (each well under three minutes).
 """
 
+import random
+import shutil
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +58,89 @@ def test_resume_is_bit_identical(tmp_path, algo):
     # and the optimiser state matches too
     s1, s2 = full.learner.ppo.optimizer.state_dict()["state"], resumed.learner.ppo.optimizer.state_dict()["state"]
     assert all(torch.equal(s1[k]["exp_avg"], s2[k]["exp_avg"]) for k in s1)
+
+
+@pytest.mark.parametrize("algo", ["ppo", "ppod"])
+def test_resume_from_a_mid_run_checkpoint_is_bit_identical(tmp_path, algo):
+    """The run is 'killed' right after a checkpoint chosen at random (its files copied away, as a
+    kill -9 would leave them), resumed from that copy, and ends exactly where the uninterrupted run
+    ends."""
+    n, T, updates = 4, 32, 5
+    base = [
+        f"ppo.num_steps={T}",
+        "ppo.num_minibatches=2",
+        "ppo.epochs=2",
+        f"num_envs={n}",
+        f"algo={algo}",
+        "log.checkpoint_every=1",
+        f"total_frames={updates * n * T}",
+    ]
+    kill_after = random.Random().randint(1, updates - 1)  # which checkpoint survives the "kill"
+    full = Trainer(cfg_for("test_corridor.yaml", tmp_path / "a", *base))
+    save, saved = full.save_checkpoint, []
+
+    def save_and_copy():
+        path = save()
+        saved.append(full.learner.updates)
+        if len(saved) == kill_after:
+            shutil.copytree(tmp_path / "a", tmp_path / "b")
+        return path
+
+    full.save_checkpoint = save_and_copy
+    full.run()
+    assert full.learner.updates == updates and (tmp_path / "b").exists(), (kill_after, saved)
+    resumed = Trainer(cfg_for("test_corridor.yaml", tmp_path / "b", *base))
+    resumed.load_checkpoint()
+    assert resumed.learner.updates == saved[kill_after - 1] < updates
+    resumed.run()
+    assert resumed.learner.updates == updates, f"killed after checkpoint {kill_after}"
+    assert torch.equal(params(resumed.learner.model), params(full.learner.model)), f"killed after {kill_after}"
+    assert resumed.coord.stats()["live_episodes"] == full.coord.stats()["live_episodes"]
+
+
+def test_kill_9_at_a_random_point_then_resume_finishes_bit_identically(tmp_path):
+    """`ppod train` as a process, kill -9 at a random moment after its second checkpoint, then
+    `--resume`: it finishes (no hang) with the same model as an uninterrupted run."""
+    args = [
+        str(ROOT / "config" / "test_corridor.yaml"),
+        "--no-progress",
+        "--set",
+        "log.tensorboard=false",
+        "--set",
+        "log.checkpoint_every=2",
+        "--set",
+        "ppo.num_steps=32",
+        "--set",
+        "num_envs=4",
+        "--frames",
+        str(300 * 4 * 32),
+    ]
+    cmd = [sys.executable, "-m", "ppod_ros.tools.cli", "train", *args]
+    assert subprocess.run([*cmd, "--run-dir", str(tmp_path / "full")], capture_output=True, timeout=300).returncode == 0
+    proc = subprocess.Popen(
+        [*cmd, "--run-dir", str(tmp_path / "run")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    ck = tmp_path / "run" / "checkpoint.pt"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            if torch.load(ck, weights_only=False)["learner"]["updates"] >= 2:
+                break
+        except (FileNotFoundError, EOFError, RuntimeError):
+            pass
+        time.sleep(0.05)
+    time.sleep(random.uniform(0.0, 1.0))  # somewhere in the run: mid-rollout, mid-update or mid-save
+    assert proc.poll() is None, "the run ended before the kill: make it longer"
+    proc.kill()
+    proc.wait()
+    r = subprocess.run(
+        [*cmd, "--run-dir", str(tmp_path / "run"), "--resume"], capture_output=True, text=True, timeout=300
+    )
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=False)["learner"]
+    b = torch.load(ck, weights_only=False)["learner"]
+    assert b["updates"] == a["updates"] == 300
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
 
 
 def test_resume_without_checkpoint_is_a_clear_error(tmp_path, capsys):

@@ -92,3 +92,69 @@ def evaluate_policy(
         rets.append(ret)
         succ.append(ret > success_threshold)
     return {"mean_return": float(np.mean(rets)), "success_rate": float(np.mean(succ)), "episodes": episodes}
+
+
+class PolicyServer:
+    """Serves a fixed policy through the step protocol (what the learner node runs for BC over ROS):
+    per-slot frame stack and GRU state reset at every ``t == 0``, the mode of the policy (as
+    :func:`evaluate_policy`), no update. Each slot's episode return is tracked from the step
+    rewards; ``done`` once ``episodes`` episodes have ended, then :meth:`results` are those of
+    :func:`evaluate_policy`. Same interface as the learner for the node's batching session."""
+
+    def __init__(self, model, k: int, num_slots: int, episodes: int, success_threshold: float = 0.0):
+        self.model, self.k, self.num_slots = model, k, num_slots
+        self.episodes, self.success_threshold = int(episodes), float(success_threshold)
+        self.stackers = [FrameStacker(k) for _ in range(num_slots)]
+        self.hidden = model.initial_state(num_slots)
+        self.returns = [0.0] * num_slots
+        self.finished: list[float] = []
+        self.held: dict[int, object] = {}  # never holds: there is no update
+        self.frames = 0
+        self.rejected: dict[str, int] = {}
+
+    @property
+    def done(self) -> bool:
+        return len(self.finished) >= self.episodes
+
+    def act(self, msgs: dict) -> dict:
+        from ppod_ros.core.protocol import ActionMsg
+
+        if not msgs:
+            return {}
+        slots = sorted(msgs)
+        obs, starts = [], []
+        for s in slots:
+            m = msgs[s]
+            if m.t == 0:
+                obs.append(self.stackers[s].reset(np.asarray(m.obs)))
+                self.returns[s] = 0.0
+            else:
+                obs.append(self.stackers[s].push(np.asarray(m.obs)))
+                self.returns[s] += float(m.reward)
+                self.frames += 1
+            starts.append(1.0 if m.t == 0 else 0.0)
+            if m.done and len(self.finished) < self.episodes:
+                self.finished.append(self.returns[s])
+        with torch.no_grad():
+            a, logp, v, h = self.model.act(
+                torch.as_tensor(np.stack(obs)), self.hidden[slots], torch.as_tensor(starts), deterministic=True
+            )
+        if self.model.hidden_size:
+            self.hidden[slots] = h
+        return {
+            s: ActionMsg(
+                msgs[s].episode, msgs[s].t, a[i].numpy().astype(np.float64).reshape(-1), float(logp[i]), float(v[i])
+            )
+            for i, s in enumerate(slots)
+        }
+
+    def results(self) -> dict:
+        rets = self.finished
+        return {
+            "mean_return": float(np.mean(rets)) if rets else float("nan"),
+            "success_rate": float(np.mean([r > self.success_threshold for r in rets])) if rets else float("nan"),
+            "episodes": len(rets),
+        }
+
+    def stats(self) -> dict:
+        return {"frames": self.frames, "updates": 0, "fps": 0.0, "episodes": len(self.finished)}

@@ -64,7 +64,7 @@ class PPOConfig:
     max_grad_norm: float = 0.5
     """global gradient-norm clip"""
     norm_adv: bool = True
-    """normalise advantages per minibatch"""
+    """normalise advantages (over the whole rollout) before the minibatches are drawn"""
     bc_coef: float = 1.0
     """weight of the behaviour-cloning term on demonstration steps (ppo_bc only)"""
 

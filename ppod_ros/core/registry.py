@@ -47,6 +47,7 @@ ALGORITHMS: dict[str, Algorithm] = {
             bc_on_replays=False,
             reward="env",
             online=True,
+            needs_demos=True,
             summary="PPO+D: PPO on live and replayed episodes (D_R with rho, D_V with phi)",
         ),
         Algorithm(
@@ -65,6 +66,7 @@ ALGORITHMS: dict[str, Algorithm] = {
             bc_on_replays=True,
             reward="env",
             online=True,
+            needs_demos=True,
             summary="PPO+BC: replayed episodes update with a behaviour-cloning loss",
         ),
         Algorithm(

@@ -38,6 +38,7 @@ import numpy as np
 
 from ppod_ros.core import wire
 from ppod_ros.core.protocol import EPISODE_UID_MAX, ActionMsg, StepMsg
+from ppod_ros.core.sessions.pairing import StepPairer
 
 IMAGE_ENCODING = wire.IMAGE_ENCODING
 IMAGE_FRAME_ID = wire.IMAGE_FRAME_ID
@@ -490,3 +491,47 @@ def decode_action(msg, action_spec: ActionSpec | None = None) -> ActionMsg:
 def encode_step_pair(codec: ObsCodec, step: StepMsg, raw: bool = False):
     """``(obs_msg, step_msg)`` for one :class:`StepMsg` (serialized bytes with ``raw``)."""
     return codec.encode(step.episode, step.t, step.obs, raw=raw), encode_step(step, raw=raw)
+
+
+class StepDecoder:
+    """A node's input side for one kind of source: decodes each slot's observation and step record
+    messages, reports malformed ones through ``reject(kind, detail)`` and returns the complete
+    :class:`StepMsg` once both halves of a key are in (:class:`~ppod_ros.core.sessions.pairing.StepPairer`).
+    ``skip(slot, episode_uid)`` drops messages before decoding (the replay node's own replays)."""
+
+    def __init__(self, codec: ObsCodec, action_spec: ActionSpec, reject, skip=None):
+        self.codec, self.action_spec, self.reject, self.skip = codec, action_spec, reject, skip
+        self.pairer = StepPairer()
+
+    def _skipped(self, slot: int, msg, image: bool) -> bool:
+        if self.skip is None:
+            return False
+        key = peek_key(msg, image=image)
+        return key is not None and self.skip(slot, int(key[0]))
+
+    def obs(self, slot: int, msg) -> StepMsg | None:
+        if self._skipped(slot, msg, self.codec.kind == "image"):
+            return None
+        try:
+            uid, t, obs = self.codec.decode(msg)
+        except MessageError as exc:
+            self.reject(exc.kind, f"slot {slot} {self.codec.topic}: {exc.detail}")
+            return None
+        return self.pairer.add_obs(slot, uid, t, obs)
+
+    def record(self, slot: int, msg) -> StepMsg | None:
+        if self._skipped(slot, msg, False):
+            return None
+        try:
+            rec = decode_step(msg, self.action_spec)
+        except MessageError as exc:
+            self.reject(exc.kind, f"slot {slot} step: {exc.detail}")
+            return None
+        return self.pairer.add_record(slot, rec)
+
+    def action(self, slot: int, msg) -> ActionMsg | None:
+        try:
+            return decode_action(msg, self.action_spec)
+        except MessageError as exc:
+            self.reject(exc.kind, f"slot {slot} action: {exc.detail}")
+            return None

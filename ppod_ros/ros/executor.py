@@ -3,35 +3,32 @@
 :class:`LeanExecutor` is a single-threaded executor for nodes whose entities do not change while
 they spin. It is kept because it measurably beats rclpy's SingleThreadedExecutor on the lockstep hot
 path (docs/ros.md, "Executor": ``bench/ros_overhead.py`` ping-pong, measured side by side).
-``PPOD_ROS_EXECUTOR=rclpy`` selects rclpy's SingleThreadedExecutor and ``PPOD_ROS_EXECUTOR=events``
-rclpy's EventsExecutor (``rclpy.experimental``) for comparison.
+``PPOD_ROS_EXECUTOR=rclpy`` selects rclpy's SingleThreadedExecutor for comparison.
 
-An executor subclass works on the base class's protected state (its task list, guard conditions,
-shutdown flag) and on each node's entity lists; that is confined to this module.
+It reads the nodes' entities through their public properties (re-checked every ``RECHECK_S``
+seconds, since the nodes create all of theirs at start) and, as any rclpy executor subclass,
+the base class's protected state (task list, guard conditions, shutdown flag).
 """
 
 from __future__ import annotations
 
+import inspect
 import os
+import time
 
 from rclpy.context import Context
 from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-from rclpy.subscription import Subscription
 from rclpy.timer import Timer
 
-EXECUTORS = ("lean", "rclpy", "events")
+EXECUTORS = ("lean", "rclpy")
 
 
 def make_executor(context: Context | None = None) -> Executor:
-    """The executor the nodes spin (``PPOD_ROS_EXECUTOR``: lean (default), rclpy or events)."""
+    """The executor the nodes spin (``PPOD_ROS_EXECUTOR``: lean (default) or rclpy)."""
     kind = os.environ.get("PPOD_ROS_EXECUTOR", "lean").lower() or "lean"
     if kind == "rclpy":
         return SingleThreadedExecutor(context=context)
-    if kind == "events":
-        from rclpy.experimental import EventsExecutor
-
-        return EventsExecutor(context=context)
     if kind != "lean":
         raise ValueError(f"PPOD_ROS_EXECUTOR must be one of {', '.join(EXECUTORS)} (got '{kind}')")
     return LeanExecutor(context=context)
@@ -61,21 +58,25 @@ class LeanExecutor(Executor):
         self._ws_key = None
         self._timeout_timer = None
         self._timeout_ns = None
+        self._checked = 0.0
+        self._n_nodes = 0
+        self._message_only: dict[int, bool] = {}
+
+    #: seconds between checks for entities added to or removed from the nodes
+    RECHECK_S = 0.5
 
     @staticmethod
     def _signature(nodes):
-        # the node's own lists (its public properties are generators); a change in any count
+        # entity counts per node, through the nodes' public (generator) properties; a change
         # rebuilds the entity lists
         return tuple(
             (
                 id(n),
-                len(n._subscriptions),
-                len(n._timers),
-                len(n._clients),  # noqa: SLF001
-                len(n._services),
-                len(n._guards),
-                sum(1 for _ in n.waitables),
-            )  # noqa: SLF001
+                *(
+                    sum(1 for _ in group)
+                    for group in (n.subscriptions, n.timers, n.clients, n.services, n.guards, n.waitables)
+                ),
+            )
             for n in nodes
         )
 
@@ -83,8 +84,13 @@ class LeanExecutor(Executor):
         """Entity lists, their handles and pointer -> entity maps; rebuilt only when a node
         gains or loses an entity."""
         nodes = self.get_nodes()
+        now = time.monotonic()
+        if self._lists is not None and now - self._checked < self.RECHECK_S and len(nodes) == self._n_nodes:
+            return self._lists
+        self._checked, self._n_nodes = now, len(nodes)
         sig = self._signature(nodes)
         if sig != self._sig:
+            self._message_only.clear()
             subs, timers, clients, services, guards, waitables = [], [], [], [], [], []
             for n in nodes:
                 subs.extend(n.subscriptions)
@@ -119,6 +125,20 @@ class LeanExecutor(Executor):
             self._ws = None
             self._ws_key = None
         return self._lists
+
+    def _takes_message_only(self, sub) -> bool:
+        """Whether the callback is called with the message alone, rclpy's rule: if it can be
+        called with one argument (else with the message and its info); decided once per
+        subscription."""
+        known = self._message_only.get(id(sub))
+        if known is None:
+            try:
+                inspect.signature(sub.callback).bind(object())
+                known = True
+            except TypeError:
+                known = False
+            self._message_only[id(sub)] = known
+        return known
 
     def _ready(self, ws, kind: str) -> list:
         """The ready entities of ``kind`` in creation order (as rclpy runs them)."""
@@ -207,7 +227,7 @@ class LeanExecutor(Executor):
             # as much as one that finds a message)
             info = sub.handle.take_message(sub.msg_type, sub.raw)
             if info is not None:
-                if sub._callback_type is Subscription.CallbackType.MessageOnly:  # noqa: SLF001
+                if self._takes_message_only(sub):
                     sub.callback(info[0])
                 else:
                     sub.callback(*info)

@@ -141,15 +141,28 @@ def declare_config(node, args: list[str] | None = None) -> Config:
 
 
 def parameters_markdown() -> str:
-    """The parameter table of docs/ros.md, from the dataclasses (type, default, description)."""
+    """The parameter table of docs/ros.md, from the dataclasses: name, ROS type, default, description
+    (``|`` and ``<`` escaped so that the Markdown table stays a table)."""
+
+    def cell(text: str, code: bool = False) -> str:
+        text = text.replace("|", "\\|")
+        return text if code else text.replace("<", "&lt;").replace(">", "&gt;")
 
     def fmt(v: Any) -> str:
         return f"`{json.dumps(v)}`" if not isinstance(v, str) else (f"`'{v}'`" if v else "`''`")
 
-    def tname(tp: Any) -> str:
-        return getattr(tp, "__name__", str(tp)) if getattr(tp, "__origin__", None) is None else str(tp)
-
     lines = ["| parameter | type | default | meaning |", "|---|---|---|---|"]
     for p in parameters():
-        lines.append(f"| `{p.name}` | {tname(p.type)} | {fmt(p.default)} | {p.doc} |")
+        kind = _TYPE_NAMES[ros_type(p)] + (" (YAML mapping)" if p.name == "env_kwargs" else "")
+        lines.append(f"| `{p.name}` | {kind} | {cell(fmt(p.default), code=True)} | {cell(p.doc)} |")
     return "\n".join(lines)
+
+
+_TYPE_NAMES = {
+    ParameterType.PARAMETER_BOOL: "bool",
+    ParameterType.PARAMETER_INTEGER: "integer",
+    ParameterType.PARAMETER_DOUBLE: "double",
+    ParameterType.PARAMETER_STRING: "string",
+    ParameterType.PARAMETER_INTEGER_ARRAY: "integer[]",
+    ParameterType.PARAMETER_DOUBLE_ARRAY: "double[]",
+}

@@ -76,11 +76,14 @@ def spin_node(factory: Callable[[list[str]], Node], args: list[str] | None, name
     argv = list(sys.argv if args is None else args)
     rclpy.init(args=argv)
     node = None
-    executor = make_executor()
+    executor = None
     code = 0
     try:
         try:
+            executor = make_executor()
             node = factory(argv)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            return 0  # stopped while starting: nothing to report
         except (ConfigError, ValueError, TypeError, OSError) as exc:
             msg = f"{name}: cannot start: {exc}"
             try:
@@ -108,8 +111,49 @@ def spin_node(factory: Callable[[list[str]], Node], args: list[str] | None, name
                     close()
                 except Exception as exc:  # noqa: BLE001 - shutting down: report, keep going
                     print(f"{name}: error while closing: {exc!r}", file=sys.stderr)
-        executor.shutdown()
+        if executor is not None:
+            executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
     return code
+
+
+class ResetClients:
+    """The per-slot ``reset`` services (std_srvs/Trigger) of the simulator, as the replay node
+    calls them: at most one request per slot in flight; :meth:`cancel` drops a request, and the
+    answer of a dropped one is never delivered. ``on_answer(slot, ok, message)``."""
+
+    def __init__(self, node: Node, prefix: str, slots, on_answer: Callable[[int, bool, str], None]):
+        from std_srvs.srv import Trigger
+
+        from ppod_ros.ros.topics import slot_topic
+
+        self._request = Trigger.Request
+        self.clients = {k: node.create_client(Trigger, slot_topic(prefix, k, "reset")) for k in slots}
+        self.futures: dict[int, Any] = {}
+        self.on_answer = on_answer
+
+    def request(self, slot: int) -> bool:
+        """False (nothing sent) while the service is not there."""
+        cli = self.clients[slot]
+        if not cli.service_is_ready():
+            return False
+        fut = self.futures[slot] = cli.call_async(self._request())
+        fut.add_done_callback(lambda f, k=slot: self._done(k, f))
+        return True
+
+    def cancel(self, slot: int) -> None:
+        fut = self.futures.pop(slot, None)
+        if fut is not None:
+            self.clients[slot].remove_pending_request(fut)
+
+    def _done(self, slot: int, fut) -> None:
+        if self.futures.get(slot) is not fut:
+            return  # the answer of a request cancelled meanwhile
+        del self.futures[slot]
+        try:
+            r = fut.result()
+            self.on_answer(slot, bool(r.success), str(r.message))
+        except Exception as exc:  # noqa: BLE001 - a failed call is retried like a refused one
+            self.on_answer(slot, False, f"reset failed: {exc!r}")

@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import sys
 from dataclasses import dataclass
+from pathlib import Path
 
 # --- QoS profiles ---------------------------------------------------------------------------
 TRAINING_DEPTH = 1000
@@ -295,11 +296,79 @@ def markdown() -> str:
     return "\n".join(lines)
 
 
+class StepPublishers:
+    """The per-slot ``<obs>`` and ``step`` publishers of a step source (the simulator, or the replay
+    node serving a replay). :meth:`publish` sends the observation first, so a receiver that pairs
+    by key gets the record as the second half, and keeps the encoded bytes: :meth:`republish`
+    re-sends them (an unanswered step), :meth:`last_obs` serves the preview."""
+
+    def __init__(self, node, codec, prefix: str, slots):
+        from std_msgs.msg import Float64MultiArray
+
+        from ppod_ros.ros import codecs as rc
+
+        self._encode_step = rc.encode_step
+        self.codec = codec
+        self.obs = {k: training_publisher(node, codec.msg_type, prefix, k, codec.kind) for k in slots}
+        self.step = {k: training_publisher(node, Float64MultiArray, prefix, k, "step") for k in slots}
+        self.last: dict[int, tuple] = {}  # slot -> (key, obs bytes, step bytes)
+
+    def publish(self, slot: int, step) -> None:
+        last = self.last.get(slot)
+        if last is None or last[0] != step.key:
+            last = (
+                step.key,
+                self.codec.encode(step.episode, step.t, step.obs, raw=True),
+                self._encode_step(step, raw=True),
+            )
+            self.last[slot] = last
+        self.republish(slot)
+
+    def republish(self, slot: int) -> None:
+        _, obs_msg, step_msg = self.last[slot]
+        self.obs[slot].publish(obs_msg)
+        self.step[slot].publish(step_msg)
+
+    def last_obs(self, slot: int):
+        return self.last[slot][1] if slot in self.last else None
+
+
+GENERATED = {
+    "<!-- BEGIN generated: python -m ppod_ros.ros.topics --markdown -->": "markdown",
+    "<!-- BEGIN generated: python -m ppod_ros.ros.topics --parameters -->": "parameters",
+}
+END_MARK = "<!-- END generated -->"
+
+
+def write_docs(path: Path) -> int:
+    """Replace every generated block of ``path`` with the current tables."""
+    from ppod_ros.ros.params import parameters_markdown
+
+    text = path.read_text()
+    for begin, kind in GENERATED.items():
+        i = text.find(begin)
+        if i < 0:
+            continue
+        j = text.index(END_MARK, i)
+        body = markdown() if kind == "markdown" else parameters_markdown()
+        text = f"{text[: i + len(begin)]}\n{body}\n{text[j:]}"
+    path.write_text(text)
+    print(f"updated the generated tables of {path}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m ppod_ros.ros.topics", description=__doc__.split("\n")[0])
     p.add_argument("--markdown", action="store_true", help="print the topic/service/QoS tables")
     p.add_argument("--parameters", action="store_true", help="print the node parameter tables")
+    p.add_argument(
+        "--write-docs", metavar="FILE", nargs="+", help="rewrite the generated blocks of these files in place"
+    )
     args = p.parse_args(argv)
+    if args.write_docs:
+        for f in args.write_docs:
+            write_docs(Path(f))
+        return 0
     if args.markdown or args.parameters:
         if args.markdown:
             print(markdown())

@@ -19,7 +19,7 @@ import argparse
 import sys
 from pathlib import Path
 
-DATA_DIR = Path(__file__).resolve().parent / "data" / "demos"
+DATA_DIR = Path(__file__).resolve().parents[1] / "data" / "demos"  # ppod_ros/data/demos
 
 # task -> (env id, controller name in ppod_ros.envs.scripted, default count, reset options)
 SCRIPTED = {

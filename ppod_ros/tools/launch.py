@@ -6,7 +6,7 @@ available from the wheels).
   ``/**`` parameter file, so that all nodes see the same values (a node section in CONFIG
   applies to the whole stack here, as in the in-process trainer).
 * Starts ``replay_node``, ``sim_node`` (``ros.sim_processes`` of them, splitting the slots; named
-  ``sim_node_0`` ... when more than one) and ``learner_node``, each as ``python -m <node>.main
+  ``sim_node_0`` ... when more than one) and ``learner_node``, each as ``python -m <node>.node
   --ros-args --params-file run_dir/launch_params.yaml -r __node:=<name>``, with the full parent
   environment (the ROS wheels need ``LD_LIBRARY_PATH``) plus ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``
   unless the user set it, and ``ROS_DOMAIN_ID`` = ``--domain-id``, else the user's
@@ -339,6 +339,13 @@ def main(argv: list[str] | None = None) -> int:
     overrides = overrides_from_args(args)
     try:
         cfg = load_config(args.config, overrides)
+    except ConfigError as exc:
+        print(f"ppod launch: {exc}", file=sys.stderr)
+        return 2
+    try:  # the env id, the demonstrations and their shape, before any node starts
+        from ppod_ros.experiment import preflight
+
+        preflight(cfg, log=lambda text: print(f"ppod launch: {text}", file=sys.stderr))
     except ConfigError as exc:
         print(f"ppod launch: {exc}", file=sys.stderr)
         return 2
