@@ -248,7 +248,11 @@ def pingpong(args, env: dict, tmp: Path) -> dict:
                 ex.shutdown()
                 node.destroy_node()
                 sim.send_signal(2)
-                sim.wait(20)
+                try:
+                    sim.wait(20)
+                except subprocess.TimeoutExpired:  # never leave a node spinning behind a benchmark
+                    sim.kill()
+                    sim.wait()
             results[f"sim_{n_slots}_slots_steps_per_s"] = rate
             print(f"[ping-pong] sim_node, {n_slots} slot(s): {rate:.0f} lockstep steps/s", flush=True)
         results["raw_round_trips_per_s"] = _raw_pingpong(args, env)

@@ -154,8 +154,11 @@ class Experiment:
         return store
 
     def coordinator(self, store: ReplayStore, num_slots: int, seed: int | None = None) -> Coordinator:
+        """The per-slot schedule and recorders. A store saved by the replay node carries the
+        source-choice RNG (``extra['scheduler']``): the schedule then continues where it stopped
+        instead of starting its random sequence again."""
         cfg = self.cfg
-        return Coordinator(
+        coord = Coordinator(
             store,
             num_slots,
             seed=cfg.seed if seed is None else seed,
@@ -163,6 +166,9 @@ class Experiment:
             window=cfg.log.window,
             add_successes=cfg.replay.add_successes,
         )
+        if "scheduler" in store.extra:
+            coord.scheduler.load_state_dict(store.extra["scheduler"])
+        return coord
 
     def _torch(self) -> None:
         """Seed torch and set its threads, once, before the first part that uses it (nothing before
@@ -305,7 +311,18 @@ def preflight(cfg: Config, log: Log = print) -> None:
 # ---------------------------------------------------------------------------------------------
 # the run logger: one row per update into history, TensorBoard, checkpoints, the summary
 # ---------------------------------------------------------------------------------------------
-REPLAY_KEYS = ("live_frames", "success_rate", "mean_return", "rho", "phi", "dr_size", "dv_size")
+REPLAY_KEYS = (
+    "live_frames",
+    "replayed_frames",
+    "success_rate",
+    "mean_return",
+    "mean_length",
+    "rho",
+    "phi",
+    "dr_size",
+    "dv_size",
+    "demo_value_max",
+)
 
 
 class RunLogger:

@@ -22,6 +22,7 @@ import sys
 import time
 from pathlib import Path
 
+from ppod_ros.algo.bc import demo_sequences, max_value_on
 from ppod_ros.algo.checkpoint import set_rng_state
 from ppod_ros.algo.learner import Learner
 from ppod_ros.algo.sources import LiveSlot, ReplaySlot
@@ -40,6 +41,8 @@ class Trainer:
         self.coord = self.exp.coordinator(self.store, self.n)
         self.learner = self.exp.learner(self.n, logger=log)
         self.learner.on_update = self._on_update
+        # the demonstrations as the learner sees them, for the critic's max V on them in the history
+        self._demo_seqs = demo_sequences(self.store.demos(), self.learner.k)
         # Same seeding as sim_node: slot k gets seed * 1000 + k.
         self.lives = [LiveSlot(env, seed=cfg.seed * 1000 + i) for i, env in enumerate(self.envs)]
         self.sources: list = [None] * self.n
@@ -114,7 +117,10 @@ class Trainer:
         return self.logger.history
 
     def _on_update(self, learner: Learner) -> None:
-        row = self.logger.record(learner, self.coord.stats())
+        stats = self.coord.stats()
+        if self._demo_seqs:
+            stats["demo_value_max"] = max_value_on(learner.model, self._demo_seqs)
+        row = self.logger.record(learner, stats)
         if self._progress is not None:
             self._progress.update(self._task, completed=learner.frames, stats=self._stats_text(row))
 

@@ -38,6 +38,7 @@ class ReplayNode(Node):
         self.action_spec = rc.ActionSpec.from_space(exp.action_space)
         self.store = exp.store(resume=ros.resume)
         self.coord = exp.coordinator(self.store, self.n)
+        self.coord.on_success = lambda ep: self.save()  # a success is on disk (fsync'd) before the next decision
         self.reject = LogOnce(self.get_logger())
         self.inputs = rc.StepDecoder(
             self.codec, self.action_spec, self.reject, skip=lambda k, uid: self.session.is_own(k, uid)
@@ -119,6 +120,7 @@ class ReplayNode(Node):
 
     def save(self, background: bool = False) -> None:
         self.session.mark_saved(time.monotonic())
+        self.store.extra["scheduler"] = self.coord.scheduler.state_dict()  # the schedule continues on restart
         self.saver.save(background)
 
     # -- reporting ------------------------------------------------------------------------------

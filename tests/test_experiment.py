@@ -226,3 +226,21 @@ def test_bad_input_is_one_line_and_exit_2_before_anything_starts(tmp_path, comma
         assert len(r.stderr.strip().splitlines()) == 1, r.stderr
         if command == "launch":
             assert "started" not in r.stdout  # no node was started
+
+
+def test_the_source_choice_continues_after_a_restart(tmp_path):
+    """The replay node saves the scheduler's RNG with the store: a restarted node draws the sources
+    the running one would have drawn next, instead of repeating its first draws."""
+    cfg = _cfg(tmp_path, "ppod", "replay.rho=0.5")
+    exp = build(cfg)
+    store = exp.store()
+    coord = exp.coordinator(store, 2)
+    first = [coord.scheduler.choose(k % 2)[0] for k in range(20)]
+    store.extra["scheduler"] = coord.scheduler.state_dict()
+    store.save(exp.store_dir)
+    expected = [coord.scheduler.choose(k % 2)[0] for k in range(40)]
+    restarted = exp.coordinator(exp.store(resume=True), 2)
+    assert [restarted.scheduler.choose(k % 2)[0] for k in range(40)] == expected
+    fresh = exp.coordinator(exp.store(), 2)  # without the saved state it starts over
+    assert [fresh.scheduler.choose(k % 2)[0] for k in range(20)] == first
+    assert "dr" in expected and "live" in expected

@@ -116,3 +116,35 @@ def test_stack_learns_corridor_and_survives_a_killed_sim(node_procs, ros_env, ro
         assert not (ep.terminated[:-1].any() or ep.truncated[:-1].any())
         if ep.meta.get("source") == "live":
             assert ep.ret == 1.0 and np.isfinite(ep.values[:-1]).mean() > 0.9
+
+
+def test_a_killed_replay_node_loses_no_success(node_procs, ros_env, ros_domain, ros_node, tmp_path):
+    """Every success the replay node has counted (reported on /diagnostics) is on disk when it is
+    killed -9: a success joins D_R durably (fsync'd) before the next episode is decided."""
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from ppod_ros.algo.replay import ReplayStore
+    from ppod_ros.ros.topics import qos
+
+    reported = []
+
+    def on_diag(msg):
+        for st in msg.status:
+            if st.name.endswith("replay_node"):
+                values = {kv.key: kv.value for kv in st.values}
+                reported.append(int(values["dr_added"]))
+
+    ros_node.node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, qos("diagnostics"))
+    run_dir = tmp_path / "run"
+    launch = _launch(node_procs, ros_domain, run_dir, "--frames", "100000000", "--set", "ros.diagnostics_period=0.2")
+    out = launch.wait_for_output("update 1:", 120)
+    pid = _pids(out)["replay_node"]
+    ros_node.wait(lambda: reported and reported[-1] >= 3, 180, "three successes in D_R", procs=(launch,))
+    os.kill(pid, signal.SIGKILL)
+    counted = reported[-1]
+    on_disk = ReplayStore.load(run_dir / "replay")
+    assert on_disk.counters["dr_added"] >= counted >= 3
+    live = [ep for ep in on_disk.dr_episodes() if ep.meta.get("source") == "live"]
+    assert len(live) >= min(counted, on_disk.dr_max - len(on_disk.demos()))
+    os.killpg(launch.pid, signal.SIGINT)
+    launch.proc.wait(60)

@@ -396,6 +396,55 @@ def test_re_published_steps_are_heartbeats_not_progress():
     assert any("no progress" in w for w in warnings(port))
 
 
+def test_a_long_learner_update_is_not_a_lost_source():
+    """While the learner owes the answer (a PPO update), silence is not the source's fault, even
+    if its re-sends queue unheard behind the update; no progress for slot_timeout still counts."""
+    sess, coord, _, port = make()
+    start_live(sess, port)
+    sess.on_step(0, step(0), 2.0)  # the learner holds this step through its update
+    sess.tick(2.0 + LOST + 5.0)
+    assert sess.state(0) == "live" and coord.lost_episodes == 0
+    sess.on_action(0, act(0), 30.0)  # the update is over: from now on the source owes step 1
+    sess.tick(30.0 + LOST - 0.1)
+    assert sess.state(0) == "live" and coord.lost_episodes == 0
+    sess.tick(30.0 + LOST + 0.1)
+    assert coord.lost_episodes == 1 and any("nothing heard" in w for w in warnings(port))
+
+
+def test_a_learner_that_never_answers_still_ends_the_episode_after_slot_timeout():
+    sess, coord, _, port = make()
+    start_live(sess, port)
+    sess.on_step(0, step(0), 2.0)
+    sess.tick(2.0 + SLOT - 0.1)
+    assert coord.lost_episodes == 0
+    sess.tick(2.0 + SLOT + 0.1)
+    assert coord.lost_episodes == 1 and any("no progress" in w for w in warnings(port))
+
+
+def test_lost_source_warnings_are_throttled():
+    from ppod_ros.core.sessions.replay_slots import WARN_INTERVAL
+
+    n = 5
+    sess, coord, _, port = make(num_slots=n)
+    sess.learner_present(True)
+    sess.tick(1.0)
+    for k in range(n):
+        sess.on_reset_answer(k, True, str(UID + k), 1.0)
+        sess.on_step(k, step(0, uid=UID + k), 2.0)
+        sess.on_action(k, act(0, uid=UID + k), 2.0)
+    sess.tick(2.0 + LOST + 0.1)  # every slot's source is gone at once
+    assert coord.lost_episodes == n
+    lost = [w for w in warnings(port) if "source lost" in w]
+    assert len(lost) == 1  # one line, not one per slot
+    for k in range(n):
+        sess.on_reset_answer(k, True, str(UID + 100 + k), 20.0)
+        sess.on_step(k, step(0, uid=UID + 100 + k), 20.0)
+        sess.on_action(k, act(0, uid=UID + 100 + k), 20.0)
+    sess.tick(20.0 + max(LOST, WARN_INTERVAL) + 0.1)
+    lost = [w for w in warnings(port) if "source lost" in w]
+    assert len(lost) == 2 and f"({n - 1} more like it" in lost[1]
+
+
 def test_without_resends_silence_is_not_loss():
     sess, coord, _, port = make(resend_timeout=0.0)
     start_live(sess, port)

@@ -27,6 +27,25 @@ def demo_sequences(episodes, k: int):
     return out
 
 
+@torch.no_grad()
+def max_value_on(model, seqs) -> float:
+    """``max_t V(s_t)`` over demonstration sequences (from :func:`demo_sequences`), the GRU state
+    reset at each one's start: how much the critic has learned to expect along the demonstration."""
+    best = -float("inf")
+    for obs, actions in seqs:
+        T = obs.shape[0]
+        starts = torch.zeros(T, 1)
+        starts[0] = 1.0
+        out = model.evaluate(
+            torch.as_tensor(obs).unsqueeze(1),
+            model.initial_state(1),
+            starts,
+            torch.as_tensor(actions, dtype=torch.float32).unsqueeze(1),
+        )
+        best = max(best, float(out["value"].max()))
+    return best
+
+
 def bc_loss(model, out: dict, actions: torch.Tensor) -> torch.Tensor:
     if model.discrete:
         logits = out["logits"].reshape(-1, out["logits"].shape[-1])

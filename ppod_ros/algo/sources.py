@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter, deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -185,6 +186,8 @@ class Coordinator:
         self.source_counts: list[Counter[str]] = [Counter() for _ in range(num_slots)]
         self.lost_episodes = 0
         self.add_successes = add_successes  # False: D_R holds the demonstrations only (PPO+BC without reward buffer)
+        # Called with every success that joined D_R (the replay node saves the store durably there).
+        self.on_success: Callable[[Episode], None] | None = None
         self.running: list[list[float]] = [[0.0, 0] for _ in range(num_slots)]  # return, length of the live episode
         # Recording live episodes only matters if anything is ever replayed (rho or phi > 0).
         st = store.stats()
@@ -264,6 +267,8 @@ class Coordinator:
             pass
         else:
             self.store.add_episode(ep)
+            if success and self.on_success is not None:
+                self.on_success(ep)  # the replay node makes it durable before the next decision
         self._count_live(success, ep.ret, len(ep))
 
     def _count_live(self, success: bool, ret: float, length: int) -> None:
@@ -281,6 +286,11 @@ class Coordinator:
             return float("nan")
         return float(np.mean([r for _, r, _ in self.live_results]))
 
+    def mean_length(self) -> float:
+        if not self.live_results:
+            return float("nan")
+        return float(np.mean([n for _, _, n in self.live_results]))
+
     def stats(self) -> dict:
         s = dict(self.store.stats())
         total: Counter[str] = Counter()
@@ -289,6 +299,7 @@ class Coordinator:
         s.update(
             success_rate=self.success_rate(),
             mean_return=self.mean_return(),
+            mean_length=self.mean_length(),
             live_episodes=self.live_episodes,
             live_frames=self.live_frames,
             replayed_frames=self.replayed_frames,

@@ -9,6 +9,7 @@ actions, logp 0). On disk an episode is one rosbag2 MCAP bag: :mod:`ppod_ros.io.
 from __future__ import annotations
 
 import logging
+import time
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -17,6 +18,21 @@ import numpy as np
 from ppod_ros.core.protocol import ActionMsg, StepMsg
 
 log = logging.getLogger(__name__)
+
+WARN_INTERVAL = 10.0  # seconds between two recorder warnings in the log (all recorders of a process)
+_warned = [-float("inf"), 0]  # time of the last warning, warnings suppressed since
+
+
+def _warn_throttled(problem: str) -> None:
+    """One recorder warning per ``WARN_INTERVAL`` s in the log; the rest are counted there (and
+    every problem stays in its recorder's ``problems``)."""
+    now = time.monotonic()
+    if now - _warned[0] < WARN_INTERVAL:
+        _warned[1] += 1
+        return
+    more = f" ({_warned[1]} more recorder problems in the last {now - _warned[0]:.0f} s)" if _warned[1] else ""
+    log.warning("episode recorder: %s%s", problem, more)
+    _warned[0], _warned[1] = now, 0
 
 
 @dataclass
@@ -139,7 +155,7 @@ class EpisodeRecorder:
 
     def _report(self, problem: str) -> None:
         self.problems.append(problem)
-        log.warning("episode recorder: %s", problem)
+        _warn_throttled(problem)
         if self.on_problem is not None:
             self.on_problem(problem)
 

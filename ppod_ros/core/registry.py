@@ -5,11 +5,11 @@ one entry here (plus its loss or reward transform in ``ppod_ros/algo``) and its 
 
 | name     | replays (rho, phi)   | demos into D_R | policy loss on replayed steps | reward            | trains      |
 |----------|----------------------|----------------|-------------------------------|-------------------|-------------|
-| ppod     | as configured        | yes            | PPO (importance-sampled)      | env               | online      |
+| ppod     | as configured        | yes (required) | PPO (importance-sampled)      | env               | online      |
 | ppo      | never (rho = phi = 0)| no             | PPO                           | env               | online      |
-| ppo_bc   | as configured        | yes            | behaviour cloning             | env               | online      |
-| bc       | never                | yes            | behaviour cloning only        | none              | offline     |
-| gail     | never                | yes (expert)   | PPO                           | discriminator     | online      |
+| ppo_bc   | as configured        | yes (required) | behaviour cloning             | env               | online      |
+| bc       | never                | yes (required) | behaviour cloning only        | none              | offline     |
+| gail     | never                | yes (required) | PPO                           | discriminator     | online      |
 """
 
 from __future__ import annotations

@@ -149,6 +149,7 @@ def write_episode(
     start_ns: int | None = None,
     step_ns: int = DEFAULT_STEP_NS,
     compress: bool = True,
+    fsync: bool = False,
 ) -> Path:
     """Write ``ep`` as one rosbag2 MCAP bag at ``path``; returns the path.
 
@@ -244,6 +245,9 @@ def write_episode(
                     crc = zlib.crc32(raw, crc)
             for key, text in _custom_data(ep, uid, obs_topic, crc, step_ns).items():
                 writer.set_custom_data(key, text)
+        if fsync:  # the bytes on disk before the name appears (a crash leaves the old state or the new one)
+            for f in bag_dir.iterdir():
+                _fsync(f)
         if path.suffix == ".mcap":
             src = bag_dir / f"{stem}.mcap"
             if overwrite or not path.exists():
@@ -257,9 +261,20 @@ def write_episode(
                 trash = tmp_root / "old"
                 os.rename(path, trash)
             os.rename(bag_dir, path)
+        if fsync:
+            _fsync(path.parent)
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
     return path
+
+
+def _fsync(path: Path) -> None:
+    """fsync a file or a directory (its entries)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 # ---------------------------------------------------------------------------------------------

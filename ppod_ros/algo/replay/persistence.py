@@ -53,7 +53,7 @@ def save_store(store: ReplayStore, directory, extra: dict | None = None) -> Path
     for e in store._dr + store._dv:
         p = epdir / e.bag_name
         if not p.exists():
-            write_episode(p, e.ep, uid=_bag_uid(e), start_ns=0)
+            write_episode(p, e.ep, uid=_bag_uid(e), start_ns=0, fsync=True)
             written += 1
     index = {
         "format": INDEX_FORMAT,

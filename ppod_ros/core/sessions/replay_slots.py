@@ -63,6 +63,7 @@ Stream rules (why, in a line each):
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -74,6 +75,7 @@ if TYPE_CHECKING:
     from ppod_ros.core.episode import Episode
 
 RESET_TIMEOUT = 5.0  # s without an answer from the reset service before the request is retried
+WARN_INTERVAL = 10.0  # seconds between two warnings of one kind (the rest are counted)
 MIN_SAVE_INTERVAL = 10.0  # s between two saves triggered by episode counts (a save writes bags)
 STASH_LIMIT = 16  # overtaking steps / answers kept per slot: a few resends' worth, bounded
 LEARNER_WAIT_LOG_AFTER = 10.0  # s of waiting for the learner before saying so (once)
@@ -254,6 +256,7 @@ class ReplaySession:
         self.replay_factory = replay_factory or _replay_slot
         self.save_policy = SavePolicy(save_every_episodes, save_every_s, min_save_interval, now=now)
         self.counts: Counter[str] = Counter()
+        self._warned: dict[str, tuple[float, int]] = {}  # kind -> (time of the last warning, suppressed since)
         self._slots = [_Slot(k) for k in range(self.num_slots)]
         self._t0 = float(now)
         self._learner_seen = False
@@ -372,22 +375,29 @@ class ReplaySession:
                     self.out.cancel_reset(s.index)
                     s.state = "waiting_sim"  # retried on the next tick
                     self.counts["reset_timeouts"] += 1
-                    self.out.log(
-                        "warning",
+                    self._warn_throttled(
+                        "reset_timeout",
                         f"slot {s.index}: no answer from the reset service in {self.reset_timeout:.0f} s, retrying",
+                        now,
                     )
             elif s.state == "live":
+                # Silence counts against the source only while the source owes the next step: while
+                # the learner owes the answer (a long PPO update, a busy machine) the source has
+                # nothing to say but re-sends, and those may queue behind the update. No progress at
+                # all for slot_timeout still ends the episode (a restarted learner never answers).
+                learner_owes = s.last_step is not None and s.last_action != s.last_step
                 silent, stuck = now - s.last_heard, now - s.last_progress
-                if silent > self.heartbeat_timeout or stuck > self.slot_timeout:
+                if (silent > self.heartbeat_timeout and not learner_owes) or stuck > self.slot_timeout:
                     why = (
-                        f"nothing heard for {silent:.1f} s"
-                        if silent > self.heartbeat_timeout
-                        else f"no progress for {stuck:.1f} s"
+                        f"no progress for {stuck:.1f} s"
+                        if stuck > self.slot_timeout
+                        else f"nothing heard for {silent:.1f} s"
                     )
-                    self.out.log(
-                        "warning",
-                        f"slot {s.index}: source lost mid-episode {s.uid} at {s.last_step} "
-                        f"({why}); the partial episode is dropped",
+                    self._warn_throttled(
+                        "lost",
+                        f"slot {s.index}: source lost mid-episode {s.uid} at {s.last_step} ({why}); "
+                        "the partial episode is dropped",
+                        now,
                     )
                     self._lost(s, now)
             elif s.state == "replay":
@@ -475,7 +485,7 @@ class ReplaySession:
             self.coord.observe_action(s.index, a)
             return
         s.last_action = a.key
-        s.last_progress = now
+        s.last_progress = s.last_heard = now  # the source owes the next step from now on
         self.coord.observe_action(s.index, a)
         if s.last_step_done:
             self._episode_over(s, now)
@@ -493,6 +503,17 @@ class ReplaySession:
         step = r.step(a)
         self.coord.observe_step(s.index, step)
         self._serve(s, step, now)
+
+    def _warn_throttled(self, kind: str, text: str, now: float) -> None:
+        """At most one warning of ``kind`` per ``WARN_INTERVAL`` s; the others are counted and
+        summed up in the next one (a busy machine must not turn the log into a flood)."""
+        last, quiet = self._warned.get(kind, (-math.inf, 0))
+        if now - last < WARN_INTERVAL:
+            self._warned[kind] = (last, quiet + 1)
+            return
+        more = f" ({quiet} more like it in the last {now - last:.0f} s)" if quiet else ""
+        self.out.log("warning", text + more)
+        self._warned[kind] = (now, 0)
 
     def _episode_over(self, s: _Slot, now: float) -> None:
         self.coord.episode_finished(s.index)

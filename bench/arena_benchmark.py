@@ -1,0 +1,184 @@
+"""PPO+D against its baselines on the arenas, from each arena's one shipped demonstration.
+
+    .venv/bin/python bench/arena_benchmark.py --task one_box_easy_mini --methods ppod ppo --seeds 0 \
+        --frames 1000000                       # -> bench/results/arena/one_box_easy_mini/
+
+Methods: ``ppod`` (PPO+D, the shipped config), ``ppo`` (vanilla, rho = phi = 0), ``ppo_bc`` (replayed
+demonstrations update with a behaviour-cloning loss), ``bc`` (supervised on the demonstration, then
+evaluated). Every run is ``ppod train config/<task>.yaml`` in its own process, checkpointing every
+``--checkpoint-every`` updates into ``OUT/runs/<method>_s<seed>``; running the same command again
+(or with a larger ``--frames``) continues each run with ``--resume`` from its last checkpoint, and
+its history (one row per update) continues too, so a run can be carried over several sittings.
+
+Per update the history records the success rate over the last 100 live episodes, the mean return
+and length, rho, phi, |D_R|, |D_V|, the replay share of the frames, the entropy and the critic's
+max V on the demonstration's states. ``OUT/<method>_s<seed>.json`` holds each run's curve,
+``OUT/summary.json`` per method ``final_success`` (a list, one per seed), ``frames`` and
+``frames_to_0.5``, and ``OUT/success.png`` the mean/min/max success over seeds. Run it alone on
+the machine: the load average at the start and end of each run is recorded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+METHODS = {"ppod": [], "ppo": ["algo=ppo"], "ppo_bc": ["algo=ppo_bc"], "bc": ["algo=bc"]}
+KEYS = (
+    "frames",
+    "live_frames",
+    "replayed_frames",
+    "success_rate",
+    "mean_return",
+    "mean_length",
+    "rho",
+    "phi",
+    "dr_size",
+    "dv_size",
+    "entropy",
+    "demo_value_max",
+    "fps",
+)
+
+
+def load() -> str:
+    return " ".join(Path("/proc/loadavg").read_text().split()[:3])
+
+
+def run_one(task: str, method: str, seed: int, frames: int, out: Path, every: int, extra: list[str]) -> dict:
+    run_dir = out / "runs" / f"{method}_s{seed}"
+    resume = (run_dir / "checkpoint.pt").exists()
+    sets = [*METHODS[method], f"seed={seed}", f"log.checkpoint_every={every}", "log.progress=false", *extra]
+    cmd = [
+        sys.executable,
+        "-m",
+        "ppod_ros.tools.cli",
+        "train",
+        str(ROOT / "config" / f"{task}.yaml"),
+        "--run-dir",
+        str(run_dir),
+        "--frames",
+        str(frames),
+        *(a for s in sets for a in ("--set", s)),
+    ]
+    if resume and method != "bc":
+        cmd.append("--resume")
+    print(f"[{method} s{seed}] {'resuming' if resume else 'starting'}: {frames} frames, load {load()}", flush=True)
+    t0, load0 = time.perf_counter(), load()
+    with open(out / f"{method}_s{seed}.log", "a") as log:
+        code = subprocess.run(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT).returncode
+    if code != 0:
+        raise SystemExit(f"[{method} s{seed}] failed with exit code {code}: see {out / f'{method}_s{seed}.log'}")
+    summary = json.loads((run_dir / "summary.json").read_text())
+    history = summary.get("history", [])
+    res = {
+        "method": method,
+        "seed": seed,
+        "task": task,
+        "frames": summary.get("frames", 0),
+        "final_success": summary.get("success_rate"),
+        "final_return": summary.get("mean_return"),
+        "wall_s_last_sitting": time.perf_counter() - t0,
+        "load_avg": {"start": load0, "end": load()},
+        "command": " ".join(cmd),
+        "history": [{k: h.get(k) for k in KEYS if k in h} for h in history],
+    }
+    for h in res["history"]:
+        live, rep = h.get("live_frames"), h.get("replayed_frames")
+        if live is not None and rep is not None and live + rep > 0:
+            h["replay_share"] = rep / (live + rep)
+    (out / f"{method}_s{seed}.json").write_text(json.dumps(res, indent=1, default=float))
+    print(f"[{method} s{seed}] {res['frames']} frames, success {res['final_success']}", flush=True)
+    return res
+
+
+def frames_to(history, level: float):
+    for h in history:
+        s = h.get("success_rate")
+        if s is not None and s == s and s >= level:
+            return h["frames"]
+    return None
+
+
+def summarise(out: Path, task: str, methods, seeds) -> dict:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    summary: dict = {"task": task, "machine": f"{platform.machine()}, {os.cpu_count()} cores", "methods": {}}
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for m in methods:
+        runs = [json.loads(p.read_text()) for s in seeds if (p := out / f"{m}_s{s}.json").exists()]
+        if not runs:
+            continue
+        summary["methods"][m] = {
+            "seeds": [r["seed"] for r in runs],
+            "final_success": [r["final_success"] for r in runs],
+            "frames": [r["frames"] for r in runs],
+            "frames_to_0.5": [frames_to(r["history"], 0.5) for r in runs],
+        }
+        if m == "bc":
+            continue
+        top = max(r["frames"] for r in runs)
+        grid = np.linspace(0, top, 101)
+        curves = np.array(
+            [
+                np.interp(
+                    grid,
+                    [0.0] + [h["frames"] for h in r["history"]],
+                    [0.0]
+                    + [
+                        0.0 if h.get("success_rate") != h.get("success_rate") else h["success_rate"]
+                        for h in r["history"]
+                    ],
+                )
+                for r in runs
+            ]
+        )
+        (line,) = ax.plot(grid, curves.mean(0), label=f"{m} ({len(runs)} seeds)")
+        ax.fill_between(grid, curves.min(0), curves.max(0), alpha=0.2, color=line.get_color())
+    ax.set_xlabel("learner frames")
+    ax.set_ylabel("success (last 100 live episodes)")
+    ax.set_title(task)
+    ax.set_ylim(-0.02, 1.02)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "success.png", dpi=110)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--task", default="one_box_easy_mini", help="config/<task>.yaml")
+    ap.add_argument("--methods", nargs="+", default=["ppod", "ppo"], choices=list(METHODS))
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0])
+    ap.add_argument(
+        "--frames", type=int, default=1_000_000, help="learner frames per run (a resumed run goes on to this)"
+    )
+    ap.add_argument("--checkpoint-every", type=int, default=5, help="updates between checkpoints")
+    ap.add_argument("--set", dest="extra", action="append", default=[], metavar="GROUP.KEY=VALUE")
+    ap.add_argument("--out", type=Path, default=None, help="default: bench/results/arena/<task>")
+    args = ap.parse_args(argv)
+    out = args.out or ROOT / "bench" / "results" / "arena" / args.task
+    out.mkdir(parents=True, exist_ok=True)
+    for seed in args.seeds:
+        for m in args.methods:
+            run_one(args.task, m, seed, args.frames, out, args.checkpoint_every, args.extra)
+    s = summarise(out, args.task, args.methods, args.seeds)
+    print(json.dumps(s["methods"], indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
