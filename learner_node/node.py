@@ -19,6 +19,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
 from ppod_ros.algo.checkpoint import set_rng_state
+from ppod_ros.core.config import ConfigError
 from ppod_ros.core.protocol import ActionMsg
 from ppod_ros.core.sessions.learner_batch import BatchSession
 from ppod_ros.experiment import build
@@ -36,22 +37,10 @@ class LearnerNode(Node):
         self.n = cfg.num_envs
         self.codec = rc.ObsCodec.from_space(exp.obs_space)
         self.action_spec = rc.ActionSpec.from_space(exp.action_space)
-        self.logger = exp.run_logger(save_checkpoint=self.save_checkpoint, log_updates=True)
         self.replay_status: dict[str, float] = {}
         self.offline: dict | None = None  # BC: fitted on the demonstrations here, then served for evaluation
-        if exp.algo.online:
-            self.learner = exp.learner(self.n, logger=self.get_logger().warning)
-            self.learner.on_update = lambda learner: self.logger.record(learner, self.replay_status)
-            if cfg.ros.resume:
-                self._resume()
-        else:
-            cloned, losses, n_demos = exp.cloned_policy()
-            self.learner = exp.policy_server(self.n, cloned)
-            self.offline = {"demos": n_demos, "final_bc_loss": losses[-1] if losses else float("nan")}
-            self.get_logger().info(
-                f"{cfg.algo}: fitted on {n_demos} demonstrations; evaluating "
-                f"{cfg.bc.eval_episodes} episodes through the stack"
-            )
+        self.logger = None if not cfg.ros.train else exp.run_logger(self.save_checkpoint, log_updates=True)
+        self.learner = self._policy()
         self.reject = LogOnce(self.get_logger())
         self.inputs = rc.StepDecoder(self.codec, self.action_spec, self.reject)
         self.encoded: dict[int, object] = {}  # slot -> the serialized action last published
@@ -76,6 +65,30 @@ class LearnerNode(Node):
             f"{cfg.algo} on {cfg.env_id}: {self.n} slots, {cfg.total_frames} frames (at {self.learner.frames}), "
             f"model {type(self.learner.model).__name__}, run_dir {cfg.run_dir}"
         )
+
+    def _policy(self):
+        """Training (online algorithms), BC (fit on the demos, then evaluated through the stack) or,
+        with ``ros.train`` false, inference only: the checkpoint's policy serves until stopped."""
+        cfg, exp = self.cfg, self.exp
+        if not cfg.ros.train:
+            trained = exp.learner(1)
+            if exp.load_checkpoint(trained, []) is None:
+                raise ConfigError(f"ros.train false (inference only) needs a checkpoint: {exp.checkpoint_path}")
+            self.get_logger().info(f"inference only: the policy of {exp.checkpoint_path}, nothing is written")
+            return exp.policy_server(self.n, trained, episodes=0)
+        if not exp.algo.online:
+            cloned, losses, n_demos = exp.cloned_policy()
+            self.offline = {"demos": n_demos, "final_bc_loss": losses[-1] if losses else float("nan")}
+            self.get_logger().info(
+                f"{cfg.algo}: fitted on {n_demos} demonstrations; evaluating "
+                f"{cfg.bc.eval_episodes} episodes through the stack"
+            )
+            return exp.policy_server(self.n, cloned)
+        learner = exp.learner(self.n, logger=self.get_logger().warning)
+        learner.on_update = lambda learner: self.logger.record(learner, self.replay_status)
+        if cfg.ros.resume:
+            self._resume(learner)
+        return learner
 
     @property
     def finished(self) -> bool:
@@ -114,14 +127,14 @@ class LearnerNode(Node):
             return torch.save({"model": self.learner.model.state_dict()}, self.exp.run_dir / "bc_model.pt")
         return self.exp.save_checkpoint(self.learner, self.logger.history)
 
-    def _resume(self) -> None:
-        state = self.exp.load_checkpoint(self.learner, self.logger.history)
+    def _resume(self, learner) -> None:
+        state = self.exp.load_checkpoint(learner, self.logger.history)
         if state is None:
             self.get_logger().info(f"ros.resume: no checkpoint at {self.exp.checkpoint_path}, starting fresh")
             return
         set_rng_state(state["rng"])
-        self.learner.drop_in_flight()  # episodes restart: steps of the previous process are dropped
-        self.get_logger().info(f"resumed from {self.exp.checkpoint_path} at {self.learner.frames} frames")
+        learner.drop_in_flight()  # episodes restart: steps of the previous process are dropped
+        self.get_logger().info(f"resumed from {self.exp.checkpoint_path} at {learner.frames} frames")
 
     # -- reporting ------------------------------------------------------------------------------
     def stats(self) -> dict:
@@ -139,6 +152,8 @@ class LearnerNode(Node):
             self.diag_pub.publish(diagnostic_array(self, f"ppod/{self.get_name()}", text, s))
 
     def close(self) -> None:
+        if self.logger is None:
+            return  # inference only: nothing to write
         try:
             if self.learner.done:
                 what = "frame budget reached" if self.offline is None else "evaluation done"

@@ -214,13 +214,13 @@ class Experiment:
         b = self.cfg.bc
         return learner, fit_bc(learner, demos, b.epochs, b.lr, b.batch_size, self.cfg.seed), len(demos)
 
-    def policy_server(self, num_slots: int, learner: Learner) -> PolicyServer:
-        """A fixed policy served through the step protocol for ``bc.eval_episodes`` episodes."""
+    def policy_server(self, num_slots: int, learner: Learner, episodes: int | None = None) -> PolicyServer:
+        """A fixed policy served through the step protocol for ``episodes`` episodes (default
+        ``bc.eval_episodes``; 0: until stopped)."""
         from ppod_ros.algo.bc import PolicyServer
 
-        return PolicyServer(
-            learner.model, learner.k, num_slots, self.cfg.bc.eval_episodes, self.cfg.replay.success_threshold
-        )
+        n = self.cfg.bc.eval_episodes if episodes is None else episodes
+        return PolicyServer(learner.model, learner.k, num_slots, n, self.cfg.replay.success_threshold)
 
     def _gail_reward(self, learner: Learner):
         from ppod_ros.algo.bc import demo_sequences

@@ -8,9 +8,9 @@ decides each new episode's source.
 
 Checkpoints (``run_dir/checkpoint.pt``, every ``log.checkpoint_every`` updates and at the end) hold
 the model, optimiser, counters, every RNG and, when the envs can be pickled, the whole running state
-(envs, sources, coordinator, in-flight steps), so ``--resume`` continues bit-identically. Envs that
-cannot be pickled (Box2D, PyBullet) restart their episodes on resume; the replay store is reloaded
-from ``run_dir/replay`` either way.
+(envs, sources, coordinator, in-flight steps), so ``--resume`` continues bit-identically. Envs whose
+running state cannot be pickled (Box2D's EzPickle makes a fresh env; PyBullet refuses) restart
+their episodes on resume, with the replay store reloaded from ``run_dir/replay``.
 """
 
 from __future__ import annotations
@@ -22,11 +22,20 @@ import sys
 import time
 from pathlib import Path
 
+from gymnasium.utils import EzPickle
+
 from ppod_ros.algo.bc import demo_sequences, max_value_on
 from ppod_ros.algo.checkpoint import set_rng_state
 from ppod_ros.algo.learner import Learner
 from ppod_ros.algo.sources import LiveSlot, ReplaySlot
-from ppod_ros.core.config import Config, ConfigError, add_override_arguments, load_config, overrides_from_args
+from ppod_ros.core.config import (
+    Config,
+    ConfigError,
+    add_override_arguments,
+    load_config,
+    overrides_from_args,
+    write_params_file,
+)
 from ppod_ros.experiment import Experiment, build
 
 
@@ -35,6 +44,7 @@ class Trainer:
         self.cfg = cfg
         self.log = log
         self.exp: Experiment = build(cfg, log=log)
+        write_params_file(cfg, self.exp.run_dir / "config.yaml", "written by `ppod train`: this run's configuration")
         self.n = cfg.num_envs
         self.envs = [self.exp.env() for _ in range(self.n)]
         self.store = self.exp.store()
@@ -170,18 +180,27 @@ class Trainer:
         """The learner, the store and (when picklable) the running world, at a point where the
         pending steps ``msgs`` are exactly the ones the learner expects next."""
         self.store.save(self.exp.store_dir)
-        try:
-            world = pickle.dumps((self.envs, self.lives, self.sources, self.coord, self.msgs))
-        except Exception:  # noqa: BLE001 - envs with C handles (Box2D, PyBullet) cannot be pickled
-            world = None
+        world = None
+        # EzPickle envs (Box2D) pickle as a fresh env, not as the running one: no world for them.
+        if not any(isinstance(env.unwrapped, EzPickle) for env in self.envs):
+            try:
+                world = pickle.dumps((self.envs, self.lives, self.sources, self.coord, self.msgs))
+            except Exception:  # noqa: BLE001 - envs with C handles (PyBullet) cannot be pickled
+                world = None
         return self.exp.save_checkpoint(self.learner, self.logger.history, world)
 
     def load_checkpoint(self) -> None:
         state = self.exp.load_checkpoint(self.learner, self.logger.history)
         if state is None:
             raise ConfigError(f"--resume: no checkpoint at {self.exp.checkpoint_path}")
+        world = None
         if state["world"] is not None:
-            self.envs, self.lives, self.sources, self.coord, self.msgs = pickle.loads(state["world"])
+            try:
+                world = pickle.loads(state["world"])
+            except TypeError as exc:  # an env that cannot be restored (PyBullet): restart the episodes
+                self.log(f"--resume: the running world cannot be restored ({exc}); episodes restart")
+        if world is not None:
+            self.envs, self.lives, self.sources, self.coord, self.msgs = world
             self.store = self.coord.store
         else:
             self.store = self.exp.store(resume=True)
@@ -198,6 +217,7 @@ def train_bc(cfg: Config, log=print) -> dict:
     from ppod_ros.algo.bc import evaluate_policy
 
     exp = build(cfg, log=log)
+    write_params_file(cfg, exp.run_dir / "config.yaml", "written by `ppod train`: this run's configuration")
     t0 = time.perf_counter()
     learner, losses, n_demos = exp.cloned_policy()
     res = evaluate_policy(

@@ -177,3 +177,24 @@ def test_abandoned_episode_is_cut_as_truncation():
     v = learner.pending[0].value
     learner.act({0: StepMsg(2, 0, obs)})  # the source died; a new episode starts on the slot
     assert learner.storage.truncated[0, 0] and learner.storage.final_values[0, 0] == pytest.approx(v)
+
+
+def test_a_restarted_learner_joins_running_episodes_instead_of_stalling_them():
+    """After a restart (or on joining a running stack) the first step of a slot may be mid-episode:
+    the learner answers it as an episode start (frame stack refilled, GRU reset) instead of waiting
+    for a t = 0 that comes only after the slot timeout. A mid-episode step that does not follow the
+    slot's own pending step is still refused."""
+    cfg = corridor_cfg()
+    env = gym.make(cfg.env_id)
+    learner = make_learner(cfg, env, 1, logger=lambda text: None)
+    obs = np.asarray(env.reset(seed=0)[0])
+    mid = StepMsg(episode=9, t=5, obs=obs, reward=0.0, action=np.array([1.0]), logp=-0.3)
+    out = learner.act({0: mid})
+    assert 0 in out and out[0].key == (9, 5) and learner.adopted == 1
+    nxt = StepMsg(episode=9, t=6, obs=obs, reward=0.0, action=out[0].action, logp=out[0].logp)
+    assert 0 in learner.act({0: nxt})  # the episode goes on from there
+    assert learner.storage.starts[0, 0] == 1.0  # the stored transition begins a sequence (GRU reset)
+    jump = StepMsg(episode=9, t=9, obs=obs, reward=0.0, action=np.array([1.0]), logp=-0.3)
+    assert learner.act({0: jump}) == {} and learner.rejected["step"] == 1
+    learner.drop_in_flight()  # a restart: the next step joins again
+    assert 0 in learner.act({0: jump}) and learner.adopted == 2

@@ -257,20 +257,22 @@ def test_declare_coercion():
 
 
 # --- launcher / tools helpers --------------------------------------------------------------------
-def test_params_document_and_node_specs():
+def test_params_document_and_node_specs(tmp_path):
     import dataclasses
 
     import yaml
 
-    from ppod_ros.core.config import Config
+    from ppod_ros.core.config import Config, load_config, params_document, write_params_file
     from ppod_ros.tools import launch
 
     cfg = Config()
     cfg = dataclasses.replace(cfg, env_kwargs={}, num_envs=5, ros=dataclasses.replace(cfg.ros, sim_processes=2))
-    doc = launch.params_document(cfg)
+    doc = params_document(cfg)
     params = doc["/**"]["ros__parameters"]
     assert "env_kwargs" not in params and params["ppo"]["clip"] == cfg.ppo.clip
     assert yaml.safe_load(yaml.safe_dump(doc)) == doc
+    back = load_config(write_params_file(cfg, tmp_path / "p.yaml", "a header\nof two lines"))
+    assert back == dataclasses.replace(cfg, task=cfg.env_id)  # round trip (an empty task means env_id)
     specs = launch.node_specs(cfg)
     assert [s.name for s in specs] == ["replay_node", "sim_node_0", "sim_node_1", "learner_node"]
     assert specs[1].extra == ["-p", "ros.first_slot:=0", "-p", "ros.num_slots:=3"]
@@ -320,3 +322,18 @@ def test_docs_tables_are_current():
         doc = (root / name).read_text()
         assert topics.markdown() in doc, name
         assert parameters_markdown() in doc, name
+
+
+def test_an_answer_without_action_values_is_enough_for_a_final_step():
+    from gymnasium.spaces import Discrete
+    from std_msgs.msg import Float64MultiArray
+
+    spec = rc.ActionSpec.from_space(Discrete(3))
+    msg = Float64MultiArray()
+    msg.data = [7.0, 4.0, -0.1, float("nan")]  # uid, t, logp, value; no action
+    a = rc.decode_action(msg, spec)
+    assert a.key == (7, 4) and a.action.size == 0 and np.isnan(a.value)
+    msg.data = [7.0, 4.0, -0.1, 0.5, 5.0]  # an action, but outside the space: still refused
+    with pytest.raises(rc.MessageError) as e:
+        rc.decode_action(msg, spec)
+    assert e.value.kind == "range"

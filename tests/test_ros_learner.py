@@ -3,6 +3,8 @@ logged once per kind, duplicates answered again, the node keeps running."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -104,3 +106,73 @@ def test_learner_pairs_rejects_malformed_and_answers_duplicates(node_procs, ros_
     out = learner.output()
     for kind in ("size", "encoding", "nan", "range"):
         assert out.count(f"dropped ({kind})") == 1, out
+
+
+def test_inference_only_learner_drives_the_slots_and_writes_nothing(node_procs, ros_node, tmp_path):
+    """``-p ros.train:=false``: the learner node serves its checkpoint's policy through the same
+    topics (the replay node records the episodes as live ones), trains nothing and writes nothing."""
+    import time
+
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from ppod_ros.core.config import load_config
+    from ppod_ros.ros.topics import qos
+    from ppod_ros.trainer import Trainer
+
+    root = Path(__file__).resolve().parents[1]
+    run = tmp_path / "trained"
+    cfg = load_config(
+        root / "config" / "test_corridor.yaml",
+        [
+            f"run_dir={run}",
+            "algo=ppo",
+            "demo_dir=",
+            "num_envs=2",
+            "ppo.num_steps=32",
+            "total_frames=128",
+            "log.progress=false",
+            "log.tensorboard=false",
+        ],
+    )
+    Trainer(cfg).run()
+    before = {p: p.stat().st_mtime_ns for p in run.rglob("*")}
+    common = [
+        "-p",
+        "env_id:=ppod_ros/Corridor-v0",
+        "-p",
+        "num_envs:=2",
+        "-p",
+        "algo:=ppo",
+        "-p",
+        f"run_dir:={run}",
+        "-p",
+        "ros.diagnostics_period:=0.2",
+    ]
+    episodes = []
+
+    def on_diag(msg):
+        for st in msg.status:
+            if st.name.endswith("replay_node"):
+                episodes.append(int({kv.key: kv.value for kv in st.values}["live_episodes"]))
+
+    ros_node.node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, qos("diagnostics"))
+    sim = node_procs("sim_node.node", *common)
+    replay = node_procs(
+        "replay_node.node",
+        *common,
+        "-p",
+        "replay.save_every_episodes:=0",
+        "-p",
+        "ros.save_every_s:=0.0",
+        "-p",
+        f"run_dir:={tmp_path / 'replay_run'}",
+    )
+    learner = node_procs("learner_node.node", *common, "-p", "ros.train:=false")
+    learner.wait_for_output("inference only", 60)
+    ros_node.wait(lambda: episodes and episodes[-1] >= 5, 120, "five live episodes", procs=(sim, replay, learner))
+    assert learner.alive()  # inference has no frame budget
+    time.sleep(0.5)
+    assert learner.stop() == 0
+    after = {p: p.stat().st_mtime_ns for p in run.rglob("*")}
+    assert after == before  # no checkpoint, summary or TensorBoard file written or touched
+    assert "update 1" not in learner.output()

@@ -147,3 +147,13 @@ def test_slots_are_independent(n):
     first = {k: st for k, st in port.published}
     s.on_action(1, answer(first[1]), now=0.1)
     assert [k for k, _ in port.published].count(1) == 2 and [k for k, _ in port.published].count(0) == 1
+
+
+def test_an_action_less_answer_cannot_be_executed_but_ends_nothing():
+    s, port = session()
+    s.on_reset(0, now=0.0)
+    s0 = port.published[-1][1]
+    s.on_action(0, ActionMsg(s0.episode, 0, np.zeros(0), 0.0, 0.0), now=0.1)
+    assert port.rejected == ["invalid_action"] and len(port.published) == 1
+    s.on_action(0, answer(s0), now=0.2)  # the real answer still steps
+    assert port.published[-1][1].t == 1

@@ -250,3 +250,33 @@ def test_bc_baseline_learns_from_the_demo(tmp_path):
     cfg = cfg_for("test_corridor.yaml", tmp_path, "algo=bc", "bc.epochs=300", "bc.eval_episodes=20")
     res = train(cfg, log=lambda *_: None)
     assert res["demos"] == 1 and res["success_rate"] >= 0.9
+
+
+def test_ppod_eval_runs_a_trained_policy_on_unseen_seeds(tmp_path, capsys):
+    from ppod_ros.tools.cli import main as cli
+
+    cfg = cfg_for("test_corridor.yaml", tmp_path, "ppo.num_steps=32", "num_envs=4", "total_frames=256")
+    Trainer(cfg).run()
+    assert (tmp_path / "config.yaml").exists()  # the run records its configuration
+    assert cli(["eval", str(tmp_path), "--episodes", "3", "--seed", "500"]) == 0
+    import json
+
+    res = json.loads(capsys.readouterr().out)
+    assert res["episodes"] == 3 and 0.0 <= res["success_rate"] <= 1.0 and res["trained_frames"] == 256
+    assert res["mean_length"] > 0 and res["weights"] == "checkpoint.pt"
+    assert cli(["eval", str(tmp_path / "nothing")]) == 2
+    assert "no config.yaml" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("config", ["sparse_lunar_lander.yaml", "one_box_easy_mini.yaml"])
+def test_resume_restarts_the_episodes_of_envs_whose_state_cannot_be_pickled(tmp_path, config):
+    """Box2D (EzPickle: a fresh env) and PyBullet (a client of this process) envs: the checkpoint
+    has no running world, and --resume restarts their episodes from the saved store."""
+    small = ["num_envs=2", "ppo.num_steps=16", "ppo.num_minibatches=1", "ppo.epochs=1", "log.checkpoint_every=1"]
+    Trainer(cfg_for(config, tmp_path, *small, "total_frames=64")).run()
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=False)["world"] is None
+    resumed = Trainer(cfg_for(config, tmp_path, *small, "total_frames=96"))
+    resumed.load_checkpoint()
+    assert resumed.learner.updates == 2
+    resumed.run()
+    assert resumed.learner.updates == 3 and len(resumed.store.demos()) >= 1

@@ -90,15 +90,17 @@ def fit_bc(learner: Learner, episodes, epochs: int, lr: float, batch_size: int, 
 def evaluate_policy(
     learner: Learner, env, episodes: int, seed: int, success_threshold: float = 0.0, deterministic: bool = True
 ) -> dict:
+    """Run the policy for ``episodes`` live episodes on seeds ``seed, seed + 1, ...``: success rate,
+    mean return, mean and median episode length."""
     model = learner.model
-    rets, succ = [], []
+    rets, succ, lengths = [], [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
         st = FrameStacker(learner.k)
         o = st.reset(np.asarray(obs))
         h = model.initial_state(1)
         start = torch.ones(1)
-        ret, done = 0.0, False
+        ret, done, n = 0.0, False, 0
         while not done:
             with torch.no_grad():
                 a, _, _, h = model.act(torch.as_tensor(o[None]), h, start, deterministic=deterministic)
@@ -106,11 +108,19 @@ def evaluate_policy(
             a = a[0].numpy()
             obs, r, term, trunc, _ = env.step(int(a[0]) if model.discrete else a)
             ret += float(r)
+            n += 1
             done = term or trunc
             o = st.push(np.asarray(obs))
         rets.append(ret)
         succ.append(ret > success_threshold)
-    return {"mean_return": float(np.mean(rets)), "success_rate": float(np.mean(succ)), "episodes": episodes}
+        lengths.append(n)
+    return {
+        "mean_return": float(np.mean(rets)),
+        "success_rate": float(np.mean(succ)),
+        "episodes": episodes,
+        "mean_length": float(np.mean(lengths)),
+        "median_length": float(np.median(lengths)),
+    }
 
 
 class PolicyServer:
@@ -118,7 +128,8 @@ class PolicyServer:
     per-slot frame stack and GRU state reset at every ``t == 0``, the mode of the policy (as
     :func:`evaluate_policy`), no update. Each slot's episode return is tracked from the step
     rewards; ``done`` once ``episodes`` episodes have ended, then :meth:`results` are those of
-    :func:`evaluate_policy`. Same interface as the learner for the node's batching session."""
+    :func:`evaluate_policy` (``episodes`` 0: never done, the inference-only learner node). Same
+    interface as the learner for the node's batching session."""
 
     def __init__(self, model, k: int, num_slots: int, episodes: int, success_threshold: float = 0.0):
         self.model, self.k, self.num_slots = model, k, num_slots
@@ -133,7 +144,7 @@ class PolicyServer:
 
     @property
     def done(self) -> bool:
-        return len(self.finished) >= self.episodes
+        return 0 < self.episodes <= len(self.finished)  # episodes 0: serve until stopped
 
     def act(self, msgs: dict) -> dict:
         from ppod_ros.core.protocol import ActionMsg

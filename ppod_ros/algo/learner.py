@@ -106,6 +106,8 @@ class Learner:
         self.stackers = [FrameStacker(self.k) for _ in range(num_slots)]
         self.hidden = self.model.initial_state(num_slots)
         self.pending: list[_Pending | None] = [None] * num_slots
+        self.joined = [False] * num_slots  # the slot's current episode has been seen since the start
+        self.adopted = 0  # episodes joined mid-way (see act)
         self.held: dict[int, tuple[StepMsg, np.ndarray, bool]] = {}
         self.last_values = np.zeros(num_slots, dtype=np.float32)
         self.frames = 0  # transitions trained on (live and replayed alike)
@@ -157,6 +159,14 @@ class Learner:
                     self._abandon(slot)
                 stacked = self.stackers[slot].reset(obs)
                 start = True
+            elif self.pending[slot] is None and not self.joined[slot]:
+                # The first step this learner sees of the slot is mid-episode (a restarted learner, or
+                # one that joined a running stack): learn from here, as from an episode start.
+                self.adopted += 1
+                if self.logger is not None and self.adopted == 1:
+                    self.logger(f"slot {slot}: joined episode {msg.episode} at t = {msg.t}; learning from there")
+                stacked = self.stackers[slot].reset(obs)
+                start = True
             else:
                 p = self.pending[slot]
                 if p is None or p.key != (msg.episode, msg.t - 1):
@@ -167,6 +177,7 @@ class Learner:
                     continue
                 stacked = self.stackers[slot].push(obs)
                 start = False
+            self.joined[slot] = True
             ready.append((slot, msg, stacked, start))
         if not ready:
             return {}
@@ -182,11 +193,11 @@ class Learner:
         values = value.numpy().astype(np.float64)
 
         # Complete the transitions that these steps close.
-        ins = [i for i, (_, msg, _, _) in enumerate(ready) if msg.t > 0]
+        ins = [i for i, (_, _, _, start) in enumerate(ready) if not start]  # a joined episode closes nothing
         if ins:
             env_ids = np.array([slots[i] for i in ins])
             prev = [p for p in (self.pending[slots[i]] for i in ins) if p is not None]
-            assert len(prev) == len(ins), "a step with t > 0 always follows a pending one (checked above)"
+            assert len(prev) == len(ins), "a continuing step always follows a pending one (checked above)"
             msgs_i = [ready[i][1] for i in ins]
             self.storage.insert(
                 env_ids,
@@ -207,7 +218,7 @@ class Learner:
 
         out: dict[int, ActionMsg] = {}
         for i, (slot, msg, stacked, start) in enumerate(ready):
-            if msg.t > 0 and self.storage.env_full(slot):
+            if not start and self.storage.env_full(slot):
                 # This slot's share is full: keep s_T's old-policy value for GAE, answer after the update.
                 self.last_values[slot] = values[i]
                 self.held[slot] = (msg, stacked, start)
@@ -263,13 +274,15 @@ class Learner:
         return out
 
     def drop_in_flight(self) -> None:
-        """Forget pending and held steps (after a restart, every slot begins a new episode)."""
+        """Forget pending and held steps (after a restart): a slot's next step, an episode start or
+        a step of a running episode, begins it anew."""
         self.pending = [None] * self.num_slots
+        self.joined = [False] * self.num_slots
         self.held.clear()
 
     # ------------------------------------------------------------------------------------------
     def stats(self) -> dict:
-        s = {"frames": self.frames, "updates": self.updates, "fps": self.fps}
+        s = {"frames": self.frames, "updates": self.updates, "fps": self.fps, "adopted": self.adopted}
         s.update({f"loss/{k}": v for k, v in self.last_update_stats.items()})
         return s
 

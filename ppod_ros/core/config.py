@@ -185,6 +185,8 @@ class RosConfig:
     """learner_node: wait up to this many seconds for the other slots' steps before a partial batch"""
     resume: bool = False
     """replay_node, learner_node: continue from run_dir (the launcher sets it when it respawns them)"""
+    train: bool = True
+    """learner_node: false = inference only: drive the slots with run_dir/checkpoint.pt's policy, write nothing"""
     respawn: bool = False
     """launcher: restart a node that dies"""
     respawn_delay: float = 1.0
@@ -495,9 +497,34 @@ def load_config(path: str | Path | None = None, overrides: list[str] | dict[str,
 
 
 def params_document(cfg: Config) -> dict[str, Any]:
-    """``cfg`` as a ``ros__parameters`` document (``/**`` only), the file the launcher hands to
-    every node."""
-    return {"/**": {"ros__parameters": cfg.to_dict()}}
+    """``cfg`` as a ``ros__parameters`` document (``/**`` only): the file the launcher hands to every
+    node, and the record of a run's configuration. Empty mappings and lists are left out (a ROS
+    parameter needs a value); their defaults are empty anyway."""
+
+    def clean(d: dict) -> dict:
+        out = {}
+        for k, v in d.items():
+            if isinstance(v, dict):
+                v = clean(v)
+                if not v:
+                    continue
+            elif isinstance(v, (list, tuple)) and not v:
+                continue
+            out[k] = list(v) if isinstance(v, tuple) else v
+        return out
+
+    return {"/**": {"ros__parameters": clean(cfg.to_dict())}}
+
+
+def write_params_file(cfg: Config, path: str | Path, header: str = "") -> Path:
+    """Write :func:`params_document` to ``path`` atomically; ``load_config(path)`` reads it back."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    text = "".join(f"# {line}\n" for line in header.splitlines())
+    tmp.write_text(text + yaml.safe_dump(params_document(cfg), sort_keys=False, default_flow_style=None))
+    tmp.replace(path)
+    return path
 
 
 def to_json(cfg: Config) -> str:

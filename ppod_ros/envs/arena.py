@@ -410,6 +410,15 @@ class ArenaEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 15}
 
+    # A PyBullet physics client lives in its process only: a pickled copy would point at a client id
+    # that does not exist where it is unpickled. ppod train then checkpoints without the running
+    # world and restarts the episodes on --resume.
+    def __getstate__(self):
+        raise TypeError(f"{type(self).__name__} holds a PyBullet client and cannot be pickled")
+
+    def __setstate__(self, state):
+        raise TypeError(f"{type(self).__name__} holds a PyBullet client and cannot be unpickled")
+
     def __init__(
         self,
         task: str = "one_box_easy",

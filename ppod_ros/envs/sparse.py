@@ -151,6 +151,15 @@ class SparseReacher(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 60}
 
+    # A PyBullet physics client lives in its process only: a pickled copy would point at a client id
+    # that does not exist where it is unpickled. ppod train then checkpoints without the running
+    # world and restarts the episodes on --resume.
+    def __getstate__(self):
+        raise TypeError(f"{type(self).__name__} holds a PyBullet client and cannot be pickled")
+
+    def __setstate__(self, state):
+        raise TypeError(f"{type(self).__name__} holds a PyBullet client and cannot be unpickled")
+
     def __init__(self, render_mode: str | None = None, max_steps: int = 150):
         import pybullet
         import pybullet_data

@@ -472,8 +472,10 @@ def encode_action(msg_in: ActionMsg, msg_type=None, raw: bool = False):
 
 
 def decode_action(msg, action_spec: ActionSpec | None = None) -> ActionMsg:
-    """Decode and validate an ``action`` message (the value may be NaN: unknown); the layout of
-    :func:`wire.decode_action`, checked on Python floats."""
+    """Decode and validate an ``action`` message; the layout of :func:`wire.decode_action`, checked
+    on Python floats. The value may be NaN (unknown, as in the bags). An answer without action
+    values is accepted: it is all the final step of an episode needs, and a source that must
+    execute it rejects it (``invalid_action``)."""
     a = _as_f64(msg, "action", ACTION_HEADER)
     v = a.tolist()
     uid, t = _key(v[0], v[1], "action")
@@ -481,7 +483,9 @@ def decode_action(msg, action_spec: ActionSpec | None = None) -> ActionMsg:
     if not math.isfinite(logp):
         raise MessageError("nan", f"action ({uid}, {t}): logp {logp} not finite")
     act = v[ACTION_HEADER:]
-    if action_spec is not None:
+    if not act:
+        pass  # no action: enough to answer an episode's final step (its value is what counts there)
+    elif action_spec is not None:
         action_spec.check_values(act, f"action ({uid}, {t})")
     elif not _finite(act):
         raise MessageError("nan", f"action ({uid}, {t}): action {act} is not finite")

@@ -8,6 +8,7 @@ import sys
 # subcommand -> (module:function, one-line help). Imports are lazy so `ppod --help` is instant.
 COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("ppod_ros.trainer:main", "train in one process (no ROS) from a config file"),
+    "eval": ("ppod_ros.tools.evaluate:main", "evaluate a trained policy on unseen seeds, in one process"),
     "launch": ("ppod_ros.tools.launch:main", "start the whole ROS 2 stack for a config file"),
     "topic": ("ppod_ros.tools.topic_tools:topic_main", "list | info | echo | hz, like `ros2 topic`"),
     "node": ("ppod_ros.tools.topic_tools:node_main", "list running nodes, like `ros2 node list`"),

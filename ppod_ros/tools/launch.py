@@ -36,7 +36,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ppod_ros.core.config import Config
+from ppod_ros.core.config import Config, write_params_file
 from ppod_ros.ros.environment import DEFAULT_DOMAIN_ID, effective_domain_id, ros_environment
 
 COLOURS = ("\033[36m", "\033[33m", "\033[35m", "\033[32m", "\033[34m", "\033[31m")
@@ -260,38 +260,6 @@ class Launcher:
 
 
 # --- config -> parameter file -------------------------------------------------------------------
-def params_document(cfg: Config) -> dict:
-    """The merged config as a ``/**`` ROS parameter file document (empty mappings dropped: a
-    parameter needs a value)."""
-
-    def clean(d: dict) -> dict:
-        out = {}
-        for k, v in d.items():
-            if isinstance(v, dict):
-                v = clean(v)
-                if not v:
-                    continue
-            elif isinstance(v, (list, tuple)) and not v:
-                continue
-            out[k] = list(v) if isinstance(v, tuple) else v
-        return out
-
-    return {"/**": {"ros__parameters": clean(cfg.to_dict())}}
-
-
-def write_params_file(cfg: Config, path: Path) -> Path:
-    import yaml
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(
-        "# written by `ppod launch`: the merged config every node of this run loaded\n"
-        + yaml.safe_dump(params_document(cfg), sort_keys=False, default_flow_style=None)
-    )
-    tmp.replace(path)
-    return path
-
-
 def node_specs(cfg: Config) -> list[NodeSpec]:
     n = cfg.num_envs
     k = max(1, min(cfg.ros.sim_processes, n))
@@ -359,7 +327,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     env["ROS_DOMAIN_ID"] = str(domain)
     run_dir = Path(cfg.run_dir)
-    params = write_params_file(cfg, run_dir / "launch_params.yaml")
+    params = write_params_file(
+        cfg, run_dir / "launch_params.yaml", "written by `ppod launch`: the merged config every node of this run loaded"
+    )
     launcher = Launcher(
         node_specs(cfg),
         params,
