@@ -32,22 +32,12 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from ppod_ros.experiment import REPLAY_KEYS  # noqa: E402  (the run logger's own list)
+
 METHODS = {"ppod": [], "ppo": ["algo=ppo"], "ppo_bc": ["algo=ppo_bc"], "bc": ["algo=bc"]}
-KEYS = (
-    "frames",
-    "live_frames",
-    "replayed_frames",
-    "success_rate",
-    "mean_return",
-    "mean_length",
-    "rho",
-    "phi",
-    "dr_size",
-    "dv_size",
-    "entropy",
-    "demo_value_max",
-    "fps",
-)
+KEYS = ("frames", *REPLAY_KEYS, "entropy", "fps")  # what the history keeps of each update's row
 
 
 def load() -> str:

@@ -24,6 +24,25 @@ ONLINE = [name for name, a in ALGORITHMS.items() if a.online]
 OFFLINE = [name for name, a in ALGORITHMS.items() if not a.online]
 
 
+def _launch(node_procs, ros_domain, run_dir, *args):
+    """``ppod launch`` of the small corridor config on the test's domain, with ``args`` added."""
+    cmd = [
+        sys.executable,
+        "-m",
+        "ppod_ros.tools.cli",
+        "launch",
+        str(CONFIG),
+        "--domain-id",
+        str(ros_domain),
+        "--run-dir",
+        str(run_dir),
+        "--no-color",
+        *args,
+        *(a for o in SMALL for a in ("--set", o)),
+    ]
+    return node_procs(cmd, name="launch", ros_args=False)
+
+
 def _cfg(tmp_path: Path, algo: str, *extra: str):
     return load_config(CONFIG, [f"algo={algo}", f"run_dir={tmp_path}", "total_frames=768", *SMALL, *extra])
 
@@ -62,27 +81,7 @@ def test_add_successes_false_keeps_dr_at_the_demos_in_process(tmp_path):
 @pytest.mark.parametrize("algo", ONLINE)
 def test_every_online_algorithm_trains_over_ros(node_procs, ros_domain, tmp_path, algo):
     run_dir = tmp_path / "run"
-    launch = node_procs(
-        [
-            sys.executable,
-            "-m",
-            "ppod_ros.tools.cli",
-            "launch",
-            str(CONFIG),
-            "--domain-id",
-            str(ros_domain),
-            "--run-dir",
-            str(run_dir),
-            "--no-color",
-            "--set",
-            f"algo={algo}",
-            "--frames",
-            "768",
-            *(a for o in SMALL for a in ("--set", o)),
-        ],
-        name="launch",
-        ros_args=False,
-    )
+    launch = _launch(node_procs, ros_domain, run_dir, "--set", f"algo={algo}", "--frames", "768")
     launch.wait_for_output("frame budget reached", 240)
     assert launch.proc.wait(60) == 0  # the stack stops when the learner is done; the summary is written by then
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -95,28 +94,8 @@ def test_every_offline_algorithm_is_evaluated_over_ros(node_procs, ros_domain, t
     """BC fits on the demonstrations in the learner node, then its policy drives the simulator
     through the stack for bc.eval_episodes episodes, like ``ppod train``'s evaluation."""
     run_dir = tmp_path / "run"
-    launch = node_procs(
-        [
-            sys.executable,
-            "-m",
-            "ppod_ros.tools.cli",
-            "launch",
-            str(CONFIG),
-            "--domain-id",
-            str(ros_domain),
-            "--run-dir",
-            str(run_dir),
-            "--no-color",
-            "--set",
-            f"algo={algo}",
-            "--set",
-            "bc.epochs=20",
-            "--set",
-            "bc.eval_episodes=6",
-            *(a for o in SMALL for a in ("--set", o)),
-        ],
-        name="launch",
-        ros_args=False,
+    launch = _launch(
+        node_procs, ros_domain, run_dir, "--set", f"algo={algo}", "--set", "bc.epochs=20", "--set", "bc.eval_episodes=6"
     )
     launch.wait_for_output("evaluation done", 240)
     assert launch.proc.wait(60) == 0
@@ -129,28 +108,16 @@ def test_every_offline_algorithm_is_evaluated_over_ros(node_procs, ros_domain, t
 @pytest.mark.ros
 def test_add_successes_false_keeps_dr_at_the_demos_over_ros(node_procs, ros_domain, tmp_path):
     run_dir = tmp_path / "run"
-    launch = node_procs(
-        [
-            sys.executable,
-            "-m",
-            "ppod_ros.tools.cli",
-            "launch",
-            str(CONFIG),
-            "--domain-id",
-            str(ros_domain),
-            "--run-dir",
-            str(run_dir),
-            "--no-color",
-            "--frames",
-            "20000",
-            "--set",
-            "replay.rho=0.5",
-            "--set",
-            "replay.add_successes=false",
-            *(a for o in SMALL for a in ("--set", o)),
-        ],
-        name="launch",
-        ros_args=False,
+    launch = _launch(
+        node_procs,
+        ros_domain,
+        run_dir,
+        "--frames",
+        "20000",
+        "--set",
+        "replay.rho=0.5",
+        "--set",
+        "replay.add_successes=false",
     )
     launch.wait_for_output("frame budget reached", 300)
     assert launch.proc.wait(60) == 0
