@@ -10,6 +10,13 @@ evaluated). Every run is ``ppod train config/<task>.yaml`` in its own process, c
 (or with a larger ``--frames``) continues each run with ``--resume`` from its last checkpoint, and
 its history (one row per update) continues too, so a run can be carried over several sittings.
 
+Every run keeps its policy every ``--snapshot-every`` frames (``log.snapshot_every``). With
+``--evaluate`` each run's final policy then plays 50 unseen seeds (``ppod eval``: success rate,
+mean and median length against the demonstration's), and the paths of its live episodes are drawn
+at several snapshots and at the end (the paper's Figure S1), with a GIF of one final episode:
+``OUT/eval_<method>_s<seed>.json``, ``OUT/paths_<method>_s<seed>_<frames>.png``,
+``OUT/episode_<method>_s<seed>.gif``; ``summary.json`` gets ``eval_success`` and lengths.
+
 Per update the history records the success rate over the last 100 live episodes, the mean return
 and length, rho, phi, |D_R|, |D_V|, the replay share of the frames, the entropy and the critic's
 max V on the demonstration's states. ``OUT/<method>_s<seed>.json`` holds each run's curve,
@@ -44,10 +51,14 @@ def load() -> str:
     return " ".join(Path("/proc/loadavg").read_text().split()[:3])
 
 
-def run_one(task: str, method: str, seed: int, frames: int, out: Path, every: int, extra: list[str]) -> dict:
+def run_one(
+    task: str, method: str, seed: int, frames: int, out: Path, every: int, extra: list[str], snapshot_every: int = 0
+) -> dict:
     run_dir = out / "runs" / f"{method}_s{seed}"
     resume = (run_dir / "checkpoint.pt").exists()
     sets = [*METHODS[method], f"seed={seed}", f"log.checkpoint_every={every}", "log.progress=false", *extra]
+    if snapshot_every > 0:
+        sets.append(f"log.snapshot_every={snapshot_every}")
     cmd = [
         sys.executable,
         "-m",
@@ -91,6 +102,38 @@ def run_one(task: str, method: str, seed: int, frames: int, out: Path, every: in
     return res
 
 
+def evaluate_run(task: str, method: str, seed: int, out: Path, episodes: int = 50, points: int = 4) -> dict | None:
+    """The final policy on ``episodes`` unseen seeds, its paths at ``points`` snapshots and at the
+    end, and a GIF of one final episode (all through ``ppod eval``)."""
+    from ppod_ros.core.config import load_config
+    from ppod_ros.io.bags import read_episode
+    from ppod_ros.tools.evaluate import evaluate
+
+    run_dir = out / "runs" / f"{method}_s{seed}"
+    if not any((run_dir / n).is_file() for n in ("checkpoint.pt", "bc_model.pt")):
+        return None
+    print(f"[{method} s{seed}] evaluating on {episodes} unseen seeds", flush=True)
+    res = evaluate(
+        run_dir, episodes, 10_000, video=out / f"episode_{method}_s{seed}.gif",
+        trajectory=out / f"paths_{method}_s{seed}_final.png",
+    )  # fmt: skip
+    snaps = sorted((run_dir / "snapshots").glob("model_*.pt"))
+    if snaps:
+        for i in np.unique(np.linspace(0, len(snaps) - 1, points).round().astype(int)):
+            f = int(snaps[i].stem.split("_")[1])
+            evaluate(run_dir, 10, 10_000, weights=snaps[i], trajectory=out / f"paths_{method}_s{seed}_{f:07d}.png")
+    demo_dir = Path(load_config(ROOT / "config" / f"{task}.yaml").demo_dir)
+    demos = sorted((demo_dir if demo_dir.is_absolute() else ROOT / demo_dir).glob("*.mcap"))
+    res["demo_lengths"] = [len(read_episode(p)) for p in demos]
+    (out / f"eval_{method}_s{seed}.json").write_text(json.dumps(res, indent=1))
+    print(
+        f"[{method} s{seed}] eval: success {res['success_rate']:.2f}, median length {res['median_length']:.0f} "
+        f"(demonstration {res['demo_lengths']})",
+        flush=True,
+    )
+    return res
+
+
 def frames_to(history, level: float):
     for h in history:
         s = h.get("success_rate")
@@ -117,6 +160,13 @@ def summarise(out: Path, task: str, methods, seeds) -> dict:
             "frames": [r["frames"] for r in runs],
             "frames_to_0.5": [frames_to(r["history"], 0.5) for r in runs],
         }
+        evals = [json.loads(p.read_text()) for s in seeds if (p := out / f"eval_{m}_s{s}.json").exists()]
+        if evals:
+            summary["methods"][m].update(
+                eval_success=[e["success_rate"] for e in evals],
+                eval_median_length=[e["median_length"] for e in evals],
+                demo_length=evals[0]["demo_lengths"],
+            )
         if m == "bc":
             continue
         top = max(r["frames"] for r in runs)
@@ -158,13 +208,19 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--checkpoint-every", type=int, default=5, help="updates between checkpoints")
     ap.add_argument("--set", dest="extra", action="append", default=[], metavar="GROUP.KEY=VALUE")
+    ap.add_argument("--snapshot-every", type=int, default=100_000, help="frames between kept policies (0: none)")
+    ap.add_argument("--evaluate", action="store_true", help="then evaluate every run (50 seeds, paths, GIF)")
+    ap.add_argument("--no-train", action="store_true", help="only --evaluate and summarise the runs there")
     ap.add_argument("--out", type=Path, default=None, help="default: bench/results/arena/<task>")
     args = ap.parse_args(argv)
     out = args.out or ROOT / "bench" / "results" / "arena" / args.task
     out.mkdir(parents=True, exist_ok=True)
     for seed in args.seeds:
         for m in args.methods:
-            run_one(args.task, m, seed, args.frames, out, args.checkpoint_every, args.extra)
+            if not args.no_train:
+                run_one(args.task, m, seed, args.frames, out, args.checkpoint_every, args.extra, args.snapshot_every)
+            if args.evaluate:
+                evaluate_run(args.task, m, seed, out)
     s = summarise(out, args.task, args.methods, args.seeds)
     print(json.dumps(s["methods"], indent=1))
     return 0

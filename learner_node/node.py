@@ -142,6 +142,7 @@ class LearnerNode(Node):
         d.update(self.session.stats(time.monotonic()))
         d.update({f"dropped/{k}": v for k, v in self.reject.counts.items()})
         d.update({f"dropped/learner_{k}": v for k, v in self.learner.rejected.items()})
+        d["dropped/unpaired"] = self.inputs.pairer.dropped
         d["done"] = self.learner.done
         return d
 

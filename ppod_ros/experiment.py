@@ -328,7 +328,9 @@ REPLAY_KEYS = (
 class RunLogger:
     """Side work after every update (SB3's callbacks, in one place): a history row of the learner's
     counters, the replay side's statistics and the losses; TensorBoard scalars in ``run_dir/tb``; a
-    checkpoint every ``log.checkpoint_every`` updates; ``run_dir/summary.json`` at the end."""
+    checkpoint every ``log.checkpoint_every`` updates; the policy's weights every
+    ``log.snapshot_every`` frames in ``run_dir/snapshots/model_<frames>.pt`` (what the policy did
+    at several points of training, for ``ppod eval --weights``); ``run_dir/summary.json`` at the end."""
 
     def __init__(self, exp: Experiment, save_checkpoint: Callable[[], Any] | None = None, log_updates: bool = False):
         self.exp = exp
@@ -337,6 +339,7 @@ class RunLogger:
         self.log_updates = log_updates
         self.history: list[dict] = []
         self.t0 = time.monotonic()
+        self._snapshot_at: int | None = None  # the next snapshot's frame count (set at the first update)
         exp.run_dir.mkdir(parents=True, exist_ok=True)
         self.writer = None
         if self.cfg.tensorboard:
@@ -364,10 +367,30 @@ class RunLogger:
                 f"update {learner.updates}: {learner.frames} frames, {learner.fps:.0f} fps"
                 + (f", success {row['success_rate']:.2f}" if "success_rate" in row else "")
             )
+        self._snapshot(learner)
         every = self.cfg.checkpoint_every
         if self.save_checkpoint is not None and every > 0 and learner.updates % every == 0:
             self.save_checkpoint()
         return row
+
+    def _snapshot(self, learner: Learner) -> None:
+        every = self.cfg.snapshot_every
+        if every <= 0:
+            return
+        d = self.exp.run_dir / "snapshots"
+        if self._snapshot_at is None:  # the first update; a resumed run goes on after its last snapshot
+            kept = [int(f.stem.split("_")[1]) for f in d.glob("model_*.pt")] if d.is_dir() else []
+            self._snapshot_at = max(kept) // every * every + every if kept else 0
+        if learner.frames < self._snapshot_at:
+            return
+        import torch
+
+        d.mkdir(exist_ok=True)
+        path = d / f"model_{learner.frames:09d}.pt"
+        tmp = path.with_suffix(".tmp")
+        torch.save({"model": learner.model.state_dict(), "frames": learner.frames, "updates": learner.updates}, tmp)
+        tmp.replace(path)
+        self._snapshot_at = learner.frames // every * every + every
 
     def write_summary(self, summary: dict[str, Any]) -> Path:
         summary = {**summary, "history": self.history}

@@ -20,12 +20,16 @@ from std_msgs.msg import Float64MultiArray
 
 from ppod_ros.algo.replay import BackgroundSaver
 from ppod_ros.core.protocol import StepMsg
+from ppod_ros.core.sessions.peers import PeerWatch
 from ppod_ros.core.sessions.replay_slots import ReplaySession
 from ppod_ros.experiment import build
 from ppod_ros.ros import codecs as rc
 from ppod_ros.ros.params import declare_config
 from ppod_ros.ros.runtime import LogOnce, ResetClients, diagnostic_array, shutdown_logger, spin_node
-from ppod_ros.ros.topics import StepPublishers, qos, training_subscription
+from ppod_ros.ros.topics import StepPublishers, qos, slot_topic, training_subscription
+
+PEER_POLL_PERIOD = 0.5  # s between two looks at who publishes each slot's steps (a restarted sim)
+RECORDER_MAX_PENDING = 64  # unpaired halves kept per slot: the recorder may lag behind the lockstep loop
 
 
 class ReplayNode(Node):
@@ -41,7 +45,11 @@ class ReplayNode(Node):
         self.coord.on_success = lambda ep: self.save()  # a success is on disk (fsync'd) before the next decision
         self.reject = LogOnce(self.get_logger())
         self.inputs = rc.StepDecoder(
-            self.codec, self.action_spec, self.reject, skip=lambda k, uid: self.session.is_own(k, uid)
+            self.codec,
+            self.action_spec,
+            self.reject,
+            skip=lambda k, uid: self.session.is_own(k, uid),
+            max_pending=RECORDER_MAX_PENDING,
         )
         self.session = ReplaySession(
             self.n,
@@ -74,6 +82,7 @@ class ReplayNode(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", qos("diagnostics"))
         if ros.diagnostics_period > 0:
             self.create_timer(ros.diagnostics_period, self._publish_diagnostics)
+        self.peers, self._step_topics, self._peers_at = PeerWatch(), [slot_topic(p, k, "step") for k in slots], 0.0
         self.create_timer(0.1, self._tick)
         s = self.store.stats()
         self.get_logger().info(
@@ -114,9 +123,21 @@ class ReplayNode(Node):
         now = time.monotonic()
         if not self.session.learner_seen:  # start no episode before the learner's publishers are there
             self.session.learner_present(all(s.get_publisher_count() > 0 for s in self.action_sub.values()))
+        if now - self._peers_at >= PEER_POLL_PERIOD:
+            self._peers_at = now
+            self._watch_sources(now)
         self.session.tick(now)
         if self.session.save_due(now):
             self.save(background=True)
+
+    def _watch_sources(self, now: float) -> None:
+        """A new publisher on a slot's step topic is a restarted (or new) simulator: see PeerWatch."""
+        me = (self.get_name(), self.get_namespace())
+        for k, topic in enumerate(self._step_topics):
+            infos = self.get_publishers_info_by_topic(topic)
+            peers = [(tuple(i.endpoint_gid), i.node_name) for i in infos if (i.node_name, i.node_namespace) != me]
+            if self.peers.update(k, peers):
+                self.session.on_source_restarted(k, now)
 
     def save(self, background: bool = False) -> None:
         self.session.mark_saved(time.monotonic())
@@ -130,6 +151,7 @@ class ReplayNode(Node):
             d.update({f"slot{k}/{kind}": c.get(kind, 0) for kind in ("live", "dr", "dv")})
         d.update(self.session.stats())
         d.update({f"dropped/{k}": v for k, v in self.reject.counts.items()})
+        d["dropped/unpaired"] = self.inputs.pairer.dropped
         return d
 
     def _publish_diagnostics(self) -> None:

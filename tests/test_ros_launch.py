@@ -86,17 +86,29 @@ def test_stack_learns_corridor_and_survives_a_killed_sim(node_procs, ros_env, ro
     from ppod_ros.core.config import ReplayConfig
 
     run_dir = tmp_path / "run"
+    # lost_timeout 30 s: only the replay node's watch of the step topics' publishers (a restarted
+    # sim has new endpoint GIDs) can end the killed sim's episodes before the respawn is in use
     launch = _launch(
-        node_procs, ros_domain, run_dir, "--frames", "30000", "--respawn", "--set", "ros.respawn_delay=0.5"
+        node_procs,
+        ros_domain,
+        run_dir,
+        "--frames",
+        "30000",
+        "--respawn",
+        "--set",
+        "ros.respawn_delay=0.5",
+        "--set",
+        "ros.lost_timeout=30",
     )
     out = launch.wait_for_output("update 3:", 180)
     sim_pid = _pids(out)["sim_node"]
     os.kill(sim_pid, signal.SIGKILL)  # mid-episode: 8 slots are stepping
     launch.wait_for_output("sim_node died (killed by SIGKILL", 30)
     launch.wait_for_output("respawning sim_node", 30)
+    launch.wait_for_output("a restarted simulator serves the slot", 30)
     assert launch.proc.wait(420) == 0, launch.output()[-4000:]
     out = launch.output()
-    assert "source lost mid-episode" in out, out[-4000:]
+    assert "source lost mid-episode" not in out, out[-4000:]
     assert "learner_node finished (frame budget reached)" in out
 
     import json
@@ -116,6 +128,46 @@ def test_stack_learns_corridor_and_survives_a_killed_sim(node_procs, ros_env, ro
         assert not (ep.terminated[:-1].any() or ep.truncated[:-1].any())
         if ep.meta.get("source") == "live":
             assert ep.ret == 1.0 and np.isfinite(ep.values[:-1]).mean() > 0.9
+
+
+def test_stack_survives_a_killed_learner_and_replay_node_at_random_points(node_procs, ros_env, ros_domain, tmp_path):
+    """kill -9 of the learner, then of the replay node, each at a random point of training: both are
+    respawned, resume from what they saved, and the run still learns and reaches its frame budget."""
+    import json
+    import random
+    import time
+
+    rng = random.Random()
+    seed = rng.randrange(10**6)
+    rng.seed(seed)
+    run_dir = tmp_path / "run"
+    launch = _launch(
+        node_procs,
+        ros_domain,
+        run_dir,
+        "--frames",
+        "30000",
+        "--respawn",
+        "--set",
+        "ros.respawn_delay=0.5",
+        "--set",
+        "log.checkpoint_every=2",
+    )
+    out = launch.wait_for_output("update 2:", 180)
+    for victim, after in (("learner_node", "update 4:"), ("replay_node", "update 8:")):
+        out = launch.wait_for_output(after, 240)
+        time.sleep(rng.uniform(0.0, 2.0))
+        pid = _pids(launch.output())[victim]
+        os.kill(pid, signal.SIGKILL)
+        launch.wait_for_output(f"{victim} died (killed by SIGKILL", 30)
+        launch.wait_for_output(f"respawning {victim}", 30)
+    assert launch.proc.wait(420) == 0, f"random seed {seed}\n" + launch.output()[-4000:]
+    out = launch.output()
+    assert "resumed from" in out and "resumed the replay store" in out, out[-4000:]
+    assert "learner_node finished (frame budget reached)" in out
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["frames"] >= 30000
+    assert summary["replay/success_rate"] >= 0.8, (seed, summary.get("history", [])[-3:])
 
 
 def test_a_killed_replay_node_loses_no_success(node_procs, ros_env, ros_domain, ros_node, tmp_path):

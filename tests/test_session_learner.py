@@ -169,8 +169,9 @@ def test_stale_step_is_dropped():
     assert len(learner.calls) == 3
     s.offer(0, step(4, 1), 3.0)  # a late re-publish of an older step
     assert len(learner.calls) == 3 and len(port.published) == 3 and s.duplicates == 0
+    assert s.stale == 1 and s.stats(3.0)["stale"] == 1
     s.offer(0, step(5, 0), 4.0)  # an older t of another episode is not stale
-    assert len(learner.calls) == 4 and port.keys()[-1] == (0, (5, 0))
+    assert len(learner.calls) == 4 and port.keys()[-1] == (0, (5, 0)) and s.stale == 1
 
 
 def test_second_step_for_a_ready_slot_answers_the_earlier_first():

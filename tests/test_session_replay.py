@@ -445,6 +445,62 @@ def test_lost_source_warnings_are_throttled():
     assert len(lost) == 2 and f"({n - 1} more like it" in lost[1]
 
 
+def test_a_restarted_simulator_drops_the_episode_at_once_and_resets_with_a_short_timeout():
+    from ppod_ros.core.sessions.replay_slots import RESTART_RESET_TIMEOUT
+
+    sess, coord, store, port = make()
+    start_live(sess, port)
+    sess.on_step(0, step(0), 2.0)
+    sess.on_action(0, act(0), 2.1)
+    sess.on_step(0, step(1), 2.2)  # mid-episode; then the sim is killed and respawned
+    sess.on_source_restarted(0, 3.0)  # long before lost_timeout (15 s)
+    assert sess.stats()["session/source_restarts"] == 1 and sess.stats()["session/lost"] == 1
+    assert store.stats()["dv_size"] == 0 and coord.live_episodes == 0  # the partial episode is gone
+    assert sess.state(0) == "resetting" and port.resets == [0, 0] and port.cleared == [0]
+    assert any("restarted simulator" in w for w in warnings(port))
+    # the first request may have gone to the dead server: retried after the short timeout ...
+    sess.tick(3.0 + RESTART_RESET_TIMEOUT + 0.05)
+    assert port.cancelled == [0] and sess.state(0) == "waiting_sim"
+    sess.tick(4.2)
+    assert sess.state(0) == "resetting" and port.resets == [0, 0, 0]
+    # ... and the next one gets the normal timeout (a slow reset is not asked again and again)
+    sess.tick(4.2 + RESTART_RESET_TIMEOUT + 0.5)
+    assert sess.state(0) == "resetting" and port.cancelled == [0]
+    sess.tick(4.2 + RESET_TIMEOUT + 0.1)
+    assert port.cancelled == [0, 0]
+
+
+def test_a_restarted_simulator_while_resetting_is_asked_again_and_replays_go_on():
+    sess, _, _, port = make()
+    sess.learner_present()
+    sess.tick(1.0)
+    assert sess.state(0) == "resetting"
+    sess.on_source_restarted(0, 1.5)  # the request went to the dead simulator
+    assert port.cancelled == [0] and port.resets == [0, 0] and sess.state(0) == "resetting"
+    sess.on_reset_answer(0, True, str(UID), 1.6)
+    assert sess.state(0) == "live"
+
+    sess, _, _, port = make(rho=1.0, demos=[demo()])
+    sess.learner_present()
+    sess.tick(1.0)
+    assert sess.state(0) == "replay"
+    sess.on_source_restarted(0, 2.0)  # a replay does not involve the simulator
+    assert sess.state(0) == "replay" and port.resets == [] and "session/lost" not in sess.stats()
+
+
+def test_inputs_for_other_episodes_and_a_full_stash_are_counted():
+    sess, _, _, port = make(stash_limit=2)
+    start_live(sess, port)
+    sess.on_step(0, step(0), 2.0)
+    sess.on_action(0, act(0, uid=UID + 1), 2.1)  # a bad uid
+    sess.on_step(0, step(0, uid=UID + 1), 2.2)  # a step of an episode the slot does not run
+    for t in (1, 2, 3):  # answers for steps not seen yet: two are stashed, the third is dropped
+        sess.on_action(0, act(t), 2.3)
+    st = sess.stats()
+    assert st["session/answers_other_episode"] == 1 and st["session/steps_other_episode"] == 1
+    assert st["session/actions_stashed"] == 2 and st["session/answers_stash_full"] == 1
+
+
 def test_without_resends_silence_is_not_loss():
     sess, coord, _, port = make(resend_timeout=0.0)
     start_live(sess, port)

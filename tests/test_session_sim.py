@@ -53,7 +53,7 @@ def test_answers_for_other_episodes_are_not_ours_and_future_ones_are_rejected():
     s.on_reset(0, now=0.0)
     s0 = port.published[-1][1]
     s.on_action(0, ActionMsg(s0.episode + 1, 0, np.array([1.0]), 0.0, 0.0), now=0.1)  # a replay's episode
-    assert len(port.published) == 1 and not port.rejected
+    assert len(port.published) == 1 and not port.rejected and s.stats(1.0)["answers_not_ours"] == 1
     s.on_action(0, ActionMsg(s0.episode, 5, np.array([1.0]), 0.0, 0.0), now=0.1)
     assert port.rejected == ["not_pending"] and len(port.published) == 1
 

@@ -263,9 +263,47 @@ def test_ppod_eval_runs_a_trained_policy_on_unseen_seeds(tmp_path, capsys):
 
     res = json.loads(capsys.readouterr().out)
     assert res["episodes"] == 3 and 0.0 <= res["success_rate"] <= 1.0 and res["trained_frames"] == 256
-    assert res["mean_length"] > 0 and res["weights"] == "checkpoint.pt"
+    assert res["mean_length"] > 0 and Path(res["weights"]).name == "checkpoint.pt"
+    assert len(res["successes"]) == 3 and np.mean(res["successes"]) == res["success_rate"]
     assert cli(["eval", str(tmp_path / "nothing")]) == 2
     assert "no config.yaml" in capsys.readouterr().err
+    # pictures need a camera task / an arena: a clear error, nothing written
+    assert cli(["eval", str(tmp_path), "--episodes", "1", "--video", str(tmp_path / "v.gif")]) == 2
+    assert "--video needs a camera task" in capsys.readouterr().err and not (tmp_path / "v.gif").exists()
+    assert cli(["eval", str(tmp_path), "--episodes", "1", "--trajectory", str(tmp_path / "t.png")]) == 2
+    assert "--trajectory needs an arena task" in capsys.readouterr().err
+    assert cli(["eval", str(tmp_path), "--weights", str(tmp_path / "missing.pt")]) == 2
+
+
+def test_snapshots_and_ppod_eval_pictures_on_an_arena(tmp_path, capsys):
+    """log.snapshot_every keeps the policy at points of training; ppod eval evaluates one of them
+    and saves the first episode (GIF, PNG strip) and the paths of the episodes on the floor plan."""
+    import json
+
+    from PIL import Image
+
+    from ppod_ros.tools.cli import main as cli
+
+    small = ["num_envs=2", "ppo.num_steps=16", "ppo.num_minibatches=1", "ppo.epochs=1", "model.gru_hidden=16"]
+    cfg = cfg_for("one_box_easy_mini.yaml", tmp_path, *small, "total_frames=96", "log.snapshot_every=64")
+    Trainer(cfg).run()
+    snaps = sorted((tmp_path / "snapshots").glob("model_*.pt"))
+    # updates at 32, 64, 96 frames: a snapshot at the first update, then at each multiple of 64 crossed
+    assert [int(p.stem.split("_")[1]) for p in snaps] == [32, 64]
+    assert torch.load(snaps[1])["frames"] == 64
+    gif, strip, paths = tmp_path / "ep.gif", tmp_path / "ep.png", tmp_path / "paths.png"
+    over = ["--set", "env_kwargs.time_limit=40"]
+    args = ["eval", str(tmp_path), "--episodes", "3", "--weights", str(snaps[0]), *over]
+    assert cli([*args, "--video", str(gif), "--trajectory", str(paths), "--trajectory-episodes", "2"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["trained_frames"] == 32 and res["episodes"] == 3 and res["weights"] == str(snaps[0])
+    with Image.open(gif) as im:  # the first episode's observations (<= 20 steps), upscaled 4x
+        assert 2 <= im.n_frames <= 21 and im.size == (64 * 4, 64 * 4)
+    with Image.open(paths) as im:
+        assert im.size[0] > 300 and im.size[1] > 300
+    assert cli(["eval", str(tmp_path), "--episodes", "1", *over, "--video", str(strip)]) == 0
+    with Image.open(strip) as im:  # up to 10 frames of 256 px, 4 px apart
+        assert im.size[1] == 256 and (im.size[0] + 4) % 260 == 0 and im.size[0] > 256
 
 
 @pytest.mark.parametrize("config", ["sparse_lunar_lander.yaml", "one_box_easy_mini.yaml"])

@@ -88,14 +88,24 @@ def fit_bc(learner: Learner, episodes, epochs: int, lr: float, batch_size: int, 
 
 
 def evaluate_policy(
-    learner: Learner, env, episodes: int, seed: int, success_threshold: float = 0.0, deterministic: bool = True
+    learner: Learner,
+    env,
+    episodes: int,
+    seed: int,
+    success_threshold: float = 0.0,
+    deterministic: bool = True,
+    observer=None,
 ) -> dict:
     """Run the policy for ``episodes`` live episodes on seeds ``seed, seed + 1, ...``: success rate,
-    mean return, mean and median episode length."""
+    mean return, mean and median episode length, and per episode whether it succeeded.
+    ``observer(i, env, obs)``, if given, sees episode ``i``'s every observation (after the reset and
+    after each step), e.g. to keep frames or the simulator's state."""
     model = learner.model
     rets, succ, lengths = [], [], []
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
+        if observer is not None:
+            observer(i, env, obs)
         st = FrameStacker(learner.k)
         o = st.reset(np.asarray(obs))
         h = model.initial_state(1)
@@ -110,6 +120,8 @@ def evaluate_policy(
             ret += float(r)
             n += 1
             done = term or trunc
+            if observer is not None:
+                observer(i, env, obs)
             o = st.push(np.asarray(obs))
         rets.append(ret)
         succ.append(ret > success_threshold)
@@ -120,6 +132,7 @@ def evaluate_policy(
         "episodes": episodes,
         "mean_length": float(np.mean(lengths)),
         "median_length": float(np.median(lengths)),
+        "successes": [bool(x) for x in succ],
     }
 
 

@@ -201,6 +201,8 @@ class LogConfig:
 
     checkpoint_every: int = 10
     """save a checkpoint every this many updates (0: only at the end)"""
+    snapshot_every: int = 0
+    """keep the policy's weights every this many frames in run_dir/snapshots (0: never), for ppod eval --weights"""
     tensorboard: bool = True
     """write TensorBoard scalars to run_dir/tb"""
     progress: bool = True

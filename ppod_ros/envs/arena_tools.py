@@ -404,14 +404,8 @@ def trajectory(task: str, demo=None, seed: int | None = None, out=None) -> Path:
     """The paper's Figure S1 for one episode: the path on the floor plan (table x-z, top) and the
     height profile (table x-y, bottom). From the task's demonstration (replayed from its seed) or,
     with ``seed``, from a fresh tele-operated episode."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     name = _names([task])[0]
     base, reduced = parse_task(name)
-    spec = arena_spec(base, reduced)
     if seed is None:
         ep, _ = _load_demo(name, demo)
         if ep.meta.get("seed") is None:
@@ -428,30 +422,60 @@ def trajectory(task: str, demo=None, seed: int | None = None, out=None) -> Path:
         finally:
             env.close()
         label = f"tele-operator, seed {seed}, {len(states) - 1} steps"
-    a = np.array([s["agent_pos"] for s in states])
-    boxes = np.array([s["box_pos"] for s in states])  # (T+1, n, 3)
+    return paths_figure(name, [states], label, IMG_DIR / f"trajectory_{name}.png" if out is None else Path(out))
+
+
+def paths_figure(task: str, episodes, title: str, out, successes=None) -> Path:
+    """The paper's Figure S1 for one or more episodes of ``task`` (a reduced or full arena name):
+    each episode's path on the floor plan (table x-z, top) and its height profile (table x-y,
+    bottom). ``episodes``: per episode the list of :meth:`ArenaEnv.state` dicts, one per step.
+    One episode is coloured by step (its boxes' paths dotted); several get one colour each, solid
+    for ``successes[i]`` true and dashed otherwise."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    base, reduced = parse_task(task)
+    spec = arena_spec(base, reduced)
     fig, (ax0, ax1) = plt.subplots(2, 1, figsize=(6.4, 8.6), gridspec_kw=dict(height_ratios=[3.2, 1]))
-    draw_layout(ax0, spec, boxes=boxes[-1, :, :2], dims=False, spawn=False)
-    for k in range(boxes.shape[1]):
-        ax0.plot(boxes[:, k, 0], boxes[:, k, 1], color="#7a5320", lw=1, ls=":")
-        ax0.plot(boxes[0, k, 0], boxes[0, k, 1], "s", color="#7a5320", ms=4, mfc="none")
-    sc = ax0.scatter(a[:, 0], a[:, 1], c=np.arange(len(a)), cmap="viridis", s=4, zorder=5)
-    ax0.plot(a[0, 0], a[0, 1], "o", color="tab:blue", ms=7, zorder=6, label="start")
-    ax0.plot(a[-1, 0], a[-1, 1], "*", color="tab:red", ms=11, zorder=6, label="end")
+    last_boxes = np.array([s["box_pos"] for s in episodes[0]])[-1, :, :2]
+    draw_layout(ax0, spec, boxes=last_boxes, dims=False, spawn=False)
+    if len(episodes) == 1:
+        states = episodes[0]
+        a = np.array([s["agent_pos"] for s in states])
+        boxes = np.array([s["box_pos"] for s in states])  # (T+1, n, 3)
+        for k in range(boxes.shape[1]):
+            ax0.plot(boxes[:, k, 0], boxes[:, k, 1], color="#7a5320", lw=1, ls=":")
+            ax0.plot(boxes[0, k, 0], boxes[0, k, 1], "s", color="#7a5320", ms=4, mfc="none")
+        sc = ax0.scatter(a[:, 0], a[:, 1], c=np.arange(len(a)), cmap="viridis", s=4, zorder=5)
+        ax0.plot(a[0, 0], a[0, 1], "o", color="tab:blue", ms=7, zorder=6, label="start")
+        ax0.plot(a[-1, 0], a[-1, 1], "*", color="tab:red", ms=11, zorder=6, label="end")
+        fig.colorbar(sc, ax=ax0, label="step", shrink=0.7)
+        ax1.scatter(a[:, 0], a[:, 2] - spec.agent.half_height, c=np.arange(len(a)), cmap="viridis", s=4)
+    else:
+        colors = plt.get_cmap("tab10")
+        for i, states in enumerate(episodes):
+            a = np.array([s["agent_pos"] for s in states])
+            ok = True if successes is None else bool(successes[i])
+            style = dict(color=colors(i % 10), lw=1.2, ls="-" if ok else "--", alpha=0.9)
+            ax0.plot(a[:, 0], a[:, 1], **style, zorder=5)
+            ax0.plot(a[0, 0], a[0, 1], "o", color=style["color"], ms=4, zorder=6)
+            ax0.plot(a[-1, 0], a[-1, 1], "*" if ok else "x", color=style["color"], ms=8, zorder=6)
+            ax1.plot(a[:, 0], a[:, 2] - spec.agent.half_height, **style)
+        ax0.plot([], [], "k-", label="success")
+        ax0.plot([], [], "k--", label="failure")
     ax0.legend(loc="upper right", fontsize=8)
-    ax0.set_title(f"{name}: {label}", fontsize=10)
+    ax0.set_title(f"{task}: {title}", fontsize=10)
     ax0.set_xlabel("x")
     ax0.set_ylabel("z (table) = PyBullet y")
-    fig.colorbar(sc, ax=ax0, label="step", shrink=0.7)
-    h = a[:, 2] - spec.agent.half_height
-    ax1.scatter(a[:, 0], h, c=np.arange(len(a)), cmap="viridis", s=4)
     ax1.axhline(spec.block_height, color="0.6", lw=0.8, ls="--")
     ax1.set_xlim(-0.5, spec.size + 0.5)
     ax1.set_ylim(-0.2 * spec.scale, spec.block_height * 1.6)
     ax1.set_xlabel("x")
     ax1.set_ylabel("height y (table)")
     fig.tight_layout()
-    out = IMG_DIR / f"trajectory_{name}.png" if out is None else Path(out)
+    out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=90)
     plt.close(fig)

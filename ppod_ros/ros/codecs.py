@@ -501,11 +501,14 @@ class StepDecoder:
     """A node's input side for one kind of source: decodes each slot's observation and step record
     messages, reports malformed ones through ``reject(kind, detail)`` and returns the complete
     :class:`StepMsg` once both halves of a key are in (:class:`~ppod_ros.core.sessions.pairing.StepPairer`).
-    ``skip(slot, episode_uid)`` drops messages before decoding (the replay node's own replays)."""
+    ``skip(slot, episode_uid)`` drops messages before decoding (the replay node's own replays).
+    ``max_pending``: unmatched halves kept per slot (see :class:`StepPairer`); the halves travel on
+    two topics, and a node that lags behind (the replay node records passively, outside the
+    lockstep loop) can see one topic's backlog run ahead of the other's by more than a few keys."""
 
-    def __init__(self, codec: ObsCodec, action_spec: ActionSpec, reject, skip=None):
+    def __init__(self, codec: ObsCodec, action_spec: ActionSpec, reject, skip=None, max_pending: int = 8):
         self.codec, self.action_spec, self.reject, self.skip = codec, action_spec, reject, skip
-        self.pairer = StepPairer()
+        self.pairer = StepPairer(max_pending)
 
     def _skipped(self, slot: int, msg, image: bool) -> bool:
         if self.skip is None:

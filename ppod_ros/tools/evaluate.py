@@ -2,13 +2,21 @@
 rl-zoo's ``enjoy``).
 
     ppod eval runs/test_corridor --episodes 50 --seed 10000
+    ppod eval runs/one_box_easy_mini --video ep.gif --trajectory paths.png
+    ppod eval runs/one_box_easy_mini --weights runs/one_box_easy_mini/snapshots/model_000200704.pt
 
 The run's configuration comes from ``RUN_DIR/config.yaml`` (written by ``ppod train``) or
 ``RUN_DIR/launch_params.yaml`` (written by ``ppod launch``), the weights from ``checkpoint.pt`` (the
 learner of any online algorithm) or ``bc_model.pt`` (BC). The policy acts on its mode unless
 ``--stochastic``; the episodes use seeds ``--seed, --seed + 1, ...``, which no training slot used
 (those are ``seed * 1000 + k``). Prints success rate, mean return and the mean and median episode
-length as JSON; ``--out FILE`` saves them.
+length as JSON; ``--out FILE`` saves them. ``--weights`` evaluates another file of the run instead
+(a snapshot kept with ``log.snapshot_every``: the policy at that point of training).
+
+Pictures: ``--video PATH`` saves the first episode as the policy saw it (camera tasks), a GIF for
+``.gif``, else a strip of 10 frames (PNG); ``--trajectory PATH`` draws the paths of the first
+``--trajectory-episodes`` episodes on the arena's floor plan, with their height profile (arena
+tasks; the paper's Figure S1).
 """
 
 from __future__ import annotations
@@ -21,7 +29,59 @@ from pathlib import Path
 from ppod_ros.core.config import ConfigError, load_config
 
 
-def evaluate(run_dir: Path, episodes: int, seed: int, deterministic: bool = True, overrides=None) -> dict:
+class Recorder:
+    """Keeps what ``--video`` and ``--trajectory`` need while the episodes run."""
+
+    def __init__(self, video: bool, trajectories: int):
+        self.video, self.trajectories = video, trajectories
+        self.frames: list = []
+        self.states: list[list[dict]] = []
+
+    def __call__(self, i: int, env, obs) -> None:
+        import numpy as np
+
+        if self.video and i == 0:
+            o = np.asarray(obs)
+            if o.ndim != 3 or o.dtype != np.uint8:
+                raise ConfigError(f"--video needs a camera task (uint8 H x W x C frames); this one observes {o.shape}")
+            self.frames.append(o.copy())
+        if i < self.trajectories:
+            state = getattr(env.unwrapped, "state", None)
+            if not callable(state):
+                raise ConfigError("--trajectory needs an arena task (its simulator state has the agent's position)")
+            if i == len(self.states):
+                self.states.append([])
+            self.states[i].append(state())
+
+
+def save_video(frames, path: Path, scale: int = 4) -> Path:
+    """A GIF (``.gif``) of the frames, or a strip of 10 of them evenly spaced (any other suffix: PNG)."""
+    import numpy as np
+    from PIL import Image
+
+    big = [np.kron(f, np.ones((scale, scale, 1), dtype=np.uint8)) for f in frames]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix.lower() == ".gif":
+        imgs = [Image.fromarray(f) for f in big]
+        imgs[0].save(path, save_all=True, append_images=imgs[1:], duration=66, loop=0)
+    else:
+        idx = np.linspace(0, len(big) - 1, min(10, len(big))).round().astype(int)
+        tiles = [np.pad(big[i], ((0, 0), (0, 4), (0, 0)), constant_values=255) for i in idx]
+        Image.fromarray(np.concatenate(tiles, axis=1)[:, :-4]).save(path)
+    return path
+
+
+def evaluate(
+    run_dir: Path,
+    episodes: int,
+    seed: int,
+    deterministic: bool = True,
+    overrides=None,
+    weights: Path | None = None,
+    video: Path | None = None,
+    trajectory: Path | None = None,
+    trajectory_episodes: int = 10,
+) -> dict:
     import torch
 
     from ppod_ros.algo.bc import evaluate_policy
@@ -35,21 +95,39 @@ def evaluate(run_dir: Path, episodes: int, seed: int, deterministic: bool = True
         raise ConfigError(
             f"{run_dir}: no config.yaml or launch_params.yaml (not a run folder of ppod train or launch?)"
         )
-    weights = next((run_dir / n for n in ("checkpoint.pt", "bc_model.pt") if (run_dir / n).is_file()), None)
     if weights is None:
-        raise ConfigError(f"{run_dir}: no checkpoint.pt or bc_model.pt to evaluate")
+        weights = next((run_dir / n for n in ("checkpoint.pt", "bc_model.pt") if (run_dir / n).is_file()), None)
+        if weights is None:
+            raise ConfigError(f"{run_dir}: no checkpoint.pt or bc_model.pt to evaluate")
+    elif not weights.is_file():
+        raise ConfigError(f"--weights {weights}: no such file")
     exp = build(cfg, log=lambda text: None)
     learner = exp.learner(1)
     state = torch.load(weights, weights_only=False)
-    learner.model.load_state_dict(state["learner"]["model"] if "learner" in state else state["model"])
+    if not isinstance(state, dict) or not ("learner" in state or "model" in state):
+        raise ConfigError(f"{weights}: not a checkpoint, snapshot or BC model of ppod_ros")
+    try:
+        learner.model.load_state_dict(state["learner"]["model"] if "learner" in state else state["model"])
+    except RuntimeError as exc:
+        raise ConfigError(f"{weights}: its weights do not fit the run's model ({str(exc).splitlines()[0]})") from None
+    rec = Recorder(video is not None, trajectory_episodes if trajectory is not None else 0)
     env = exp.env()
     try:
-        res = evaluate_policy(learner, env, episodes, seed, cfg.replay.success_threshold, deterministic)
+        res = evaluate_policy(learner, env, episodes, seed, cfg.replay.success_threshold, deterministic, observer=rec)
     finally:
         env.close()
-    res.update(run_dir=str(run_dir), weights=weights.name, task=cfg.task, seed=seed, deterministic=deterministic)
-    if "learner" in state:
-        res["trained_frames"] = state["learner"]["frames"]
+    res.update(run_dir=str(run_dir), weights=str(weights), task=cfg.task, seed=seed, deterministic=deterministic)
+    frames = state["learner"]["frames"] if "learner" in state else state.get("frames")
+    if frames is not None:
+        res["trained_frames"] = int(frames)
+    if video is not None:
+        res["video"] = str(save_video(rec.frames, video))
+    if trajectory is not None:
+        from ppod_ros.envs.arena_tools import paths_figure
+
+        shown = res["successes"][: len(rec.states)]
+        title = f"{sum(shown)}/{len(shown)} successes" + (f", {frames} frames" if frames is not None else "")
+        res["trajectory"] = str(paths_figure(cfg.task, rec.states, title, trajectory, successes=shown))
     return res
 
 
@@ -67,10 +145,27 @@ def main(argv: list[str] | None = None) -> int:
         metavar="GROUP.KEY=VALUE",
         help="override a parameter of the run's config, e.g. --set env_kwargs.max_steps=50",
     )
+    ap.add_argument("--weights", type=Path, help="evaluate this file instead (e.g. RUN_DIR/snapshots/model_*.pt)")
+    ap.add_argument("--video", type=Path, metavar="PATH", help="save the first episode: .gif, or a PNG strip")
+    ap.add_argument("--trajectory", type=Path, metavar="PATH", help="save the episodes' paths (arena tasks), PNG")
+    ap.add_argument("--trajectory-episodes", type=int, default=10, help="episodes drawn by --trajectory (10)")
     ap.add_argument("--out", type=Path, help="also write the result to this JSON file")
     args = ap.parse_args(argv)
+    if args.episodes < 1:
+        print("ppod eval: --episodes must be at least 1", file=sys.stderr)
+        return 2
     try:
-        res = evaluate(args.run_dir, args.episodes, args.seed, not args.stochastic, args.overrides)
+        res = evaluate(
+            args.run_dir,
+            args.episodes,
+            args.seed,
+            not args.stochastic,
+            args.overrides,
+            args.weights,
+            args.video,
+            args.trajectory,
+            args.trajectory_episodes,
+        )
     except ConfigError as exc:
         print(f"ppod eval: {exc}", file=sys.stderr)
         return 2

@@ -83,6 +83,7 @@ class BatchSession:
         self.t_first: float | None = None  # first step handed to the learner (throughput clock)
         self.steps_in = 0  # steps handed to the learner (rejected ones included)
         self.duplicates = 0
+        self.stale = 0  # steps older than the slot's last one in the same episode (late re-sends), dropped
         self._ready: dict[int, StepMsg] = {}  # slot -> step waiting for the next act()
         self._last_in: list[Key | None] = [None] * self.num_slots  # key last handed to the learner
         self._last_out: list[ActionMsg | None] = [None] * self.num_slots  # action last published
@@ -103,7 +104,8 @@ class BatchSession:
                 self.out.publish_action(slot, prev, resend=True)
             return
         if last is not None and step.episode == last[0] and step.t < last[1]:
-            return  # stale
+            self.stale += 1
+            return
         waiting = self._ready.get(slot)
         if waiting is not None:
             if waiting.key == step.key:
@@ -146,6 +148,7 @@ class BatchSession:
         return {
             "steps_in": self.steps_in,
             "duplicates": self.duplicates,
+            "stale": self.stale,
             "steps_per_s": self.steps_in / max(now - self.t0, 1e-9),
             "held_slots": len(self.learner.held),
         }

@@ -36,6 +36,13 @@ States of one slot and why each transition exists::
   (different writers, different topics) were stashed and are replayed in ``t`` order;
 * ``live`` -> next: the learner's answer to the terminal step carries ``V(s_T)``, so only that
   answer (not the terminal step) ends the episode;
+* ``live``/``resetting``/``waiting_sim`` -> next: a *restarted* simulator (a new publisher on the
+  slot's step topic, :meth:`ReplaySession.on_source_restarted`) will never continue the episode it
+  had; the partial episode is dropped at once instead of after ``lost_timeout``, and the first
+  reset request to the new simulator times out after ``RESTART_RESET_TIMEOUT`` instead of
+  ``reset_timeout`` (a request sent before the new server's endpoints matched is lost, and the
+  dead server lingers in the DDS graph until its lease expires; only the first request is
+  shortened, so a slow but healthy reset costs at most one extra reset);
 * ``live``/``replay`` -> lost: a source that stops (no step, not even a re-published one, for
   ``lost_timeout``; no progress for ``slot_timeout``) would hold its slot forever; the partial
   episode is dropped (:meth:`Coordinator.source_lost`) and the slot starts over;
@@ -56,7 +63,10 @@ Stream rules (why, in a line each):
   replayed in ``t`` order once the uid is known; a stashed answer that ends the episode stops
   that replay (the node before this session fed the remaining stashed steps to the next episode);
 * a repeated answer (the learner re-sends until the next step comes) is ignored, and so is an
-  answer for an episode that is over;
+  answer for an episode that is over or was never served on the slot (counted:
+  ``answers_other_episode``), a step of an episode the slot is not running (``steps_other_episode``:
+  an old episode's re-send, or a source nobody scheduled), and an overtaking answer beyond the
+  stash (``answers_stash_full``);
 * the node's own replayed steps come back on its subscriptions: :meth:`ReplaySession.is_own` lets
   it drop them by key before decoding.
 """
@@ -75,6 +85,7 @@ if TYPE_CHECKING:
     from ppod_ros.core.episode import Episode
 
 RESET_TIMEOUT = 5.0  # s without an answer from the reset service before the request is retried
+RESTART_RESET_TIMEOUT = 1.0  # the same for the first request to a restarted simulator (see on_source_restarted)
 WARN_INTERVAL = 10.0  # seconds between two warnings of one kind (the rest are counted)
 MIN_SAVE_INTERVAL = 10.0  # s between two saves triggered by episode counts (a save writes bags)
 STASH_LIMIT = 16  # overtaking steps / answers kept per slot: a few resends' worth, bounded
@@ -208,6 +219,7 @@ class _Slot:
     last_progress: float = 0.0
     last_pub: StepMsg | None = None  # the replayed step served last (re-sent until answered)
     last_pub_time: float = 0.0
+    fast_reset: bool = False  # a restarted simulator: the next reset request times out sooner
 
 
 class ReplaySession:
@@ -309,7 +321,8 @@ class ReplaySession:
             return
         if s.state == "live" and step.episode == s.uid:
             self._live_step(s, step, now)
-        # else: an old episode's re-published step, or a source not scheduled here: ignore
+        else:  # an old episode's re-published step, or a source not scheduled here
+            self.counts["steps_other_episode"] += 1
 
     def on_action(self, slot: int, action: ActionMsg, now: float) -> None:
         """The learner's answer on the slot's action topic (any answer proves the learner is there)."""
@@ -317,11 +330,14 @@ class ReplaySession:
         self._learner_seen = True
         a = action
         if a.episode != s.uid and s.state != "resetting":
-            return  # for an episode that is over (a re-sent answer): ignore
+            self.counts["answers_other_episode"] += 1  # an episode that is over (a re-send), or a bad uid
+            return
         if s.state == "resetting" or (s.state == "live" and (s.last_step is None or a.t > s.last_step[1])):
             if len(s.stash_actions) < self.stash_limit:
                 s.stash_actions[a.key] = a  # overtook its step (or the reset answer)
                 self.counts["actions_stashed"] += 1
+            else:
+                self.counts["answers_stash_full"] += 1
             return
         if s.state == "live":
             self._live_action(s, a, now)
@@ -335,6 +351,7 @@ class ReplaySession:
         s = self._slots[slot]
         if s.state != "resetting":
             return  # cancelled (timed out) meanwhile
+        s.fast_reset = False
         if not ok:
             self.counts["reset_failures"] += 1
             self.out.log("warning", f"slot {slot}: the simulator could not start an episode: {message}")
@@ -357,6 +374,28 @@ class ReplaySession:
                 break  # a stashed answer ended the episode: the rest belongs to no running episode
             self._live_step(s, step, now)
 
+    def on_source_restarted(self, slot: int, now: float) -> None:
+        """A new simulator process serves the slot (the node saw a new publisher on its step topic).
+
+        Whatever the slot's live episode was, its source is gone: the partial episode is dropped now
+        (not after ``lost_timeout``) and a new one is asked of the new simulator; resets time out
+        (the first request only) after ``RESTART_RESET_TIMEOUT``. A replayed episode goes on: it
+        does not involve the simulator."""
+        s = self._slots[slot]
+        s.fast_reset = True
+        self.counts["source_restarts"] += 1
+        if s.state in ("resetting", "waiting_sim"):
+            if s.state == "resetting":
+                self.out.cancel_reset(slot)
+            self._try_reset(s, now)
+        elif s.state == "live":
+            self._warn_throttled(
+                "restarted",
+                f"slot {slot}: a restarted simulator serves the slot; episode {s.uid} (at {s.last_step}) is dropped",
+                now,
+            )
+            self._lost(s, now)
+
     def tick(self, now: float) -> None:
         """Periodic (the node: every 0.1 s): start slots, retry resets, check liveness, re-send."""
         if not self._learner_seen:
@@ -371,13 +410,15 @@ class ReplaySession:
             elif s.state == "waiting_sim":
                 self._try_reset(s, now)
             elif s.state == "resetting":
-                if now - s.since > self.reset_timeout:
+                timeout = min(self.reset_timeout, RESTART_RESET_TIMEOUT) if s.fast_reset else self.reset_timeout
+                if now - s.since > timeout:
+                    s.fast_reset = False
                     self.out.cancel_reset(s.index)
                     s.state = "waiting_sim"  # retried on the next tick
                     self.counts["reset_timeouts"] += 1
                     self._warn_throttled(
                         "reset_timeout",
-                        f"slot {s.index}: no answer from the reset service in {self.reset_timeout:.0f} s, retrying",
+                        f"slot {s.index}: no answer from the reset service in {timeout:.1f} s, retrying",
                         now,
                     )
             elif s.state == "live":

@@ -4,7 +4,8 @@ Each slot wraps a :class:`ppod_ros.algo.sources.LiveSlot` (a gymnasium env that 
 action for its pending step). The session decides what every input means:
 
 * ``on_action``: the learner's answer. An answer for another source's episode (a replay served on
-  the same topics) is not ours; the answer to the final step only carries a value for the record;
+  the same topics, or a bad uid: the two cannot be told apart here) is not ours, only counted
+  (``answers_not_ours``); the answer to the final step only carries a value for the record;
   an answer for a step not pending is dropped; a failing ``env.step`` abandons the episode instead
   of taking the process down.
 * ``on_reset``: the reset service: a new episode (there is no auto-reset: the scheduler starts them).
@@ -47,6 +48,7 @@ class SimSlot:
     steps: int = 0
     episodes: int = 0
     resends: int = 0
+    not_ours: int = 0  # answers for another episode: a replay's, a finished one's re-send, or a bad uid
     extra: dict = field(default_factory=dict)
 
 
@@ -77,7 +79,8 @@ class SimSession:
         s = self.slots[slot]
         key = s.live.pending_key
         if key is None or a.episode != key[0]:
-            return  # an answer for another source's episode (a replay): not ours
+            s.not_ours += 1  # an answer for another source's episode (a replay), or a bad uid: not ours
+            return
         if s.awaiting == a.key:
             s.awaiting = None
         if s.live.done:
@@ -162,6 +165,7 @@ class SimSession:
             "steps": steps,
             "episodes": sum(s.episodes for s in self.slots.values()),
             "resends": sum(s.resends for s in self.slots.values()),
+            "answers_not_ours": sum(s.not_ours for s in self.slots.values()),
             "steps_per_s": steps / max(elapsed, 1e-9),
         }
 
