@@ -275,6 +275,7 @@ def main() -> None:
     ap.add_argument("--domain-id", type=int, default=143)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "faults.json")
+    ap.add_argument("--workdir", type=Path, help="keep the runs and launcher logs here (default: a temporary folder)")
     args = ap.parse_args()
 
     apply_ros_defaults(domain_id=args.domain_id)
@@ -286,9 +287,11 @@ def main() -> None:
     result = {"machine": f"{platform.machine()}, {os.cpu_count()} cores", "load_avg_start": load_avg(), "tasks": {}}
     try:
         with tempfile.TemporaryDirectory(prefix="ppod_faults_") as tmp:
+            work = args.workdir or Path(tmp)
+            work.mkdir(parents=True, exist_ok=True)
             for task in args.tasks:
                 print(f"[{task}] load {load_avg()}", flush=True)
-                result["tasks"][task] = run_task(task, args.tries, args.domain_id, rng, Path(tmp))
+                result["tasks"][task] = run_task(task, args.tries, args.domain_id, rng, work)
     finally:
         rclpy.try_shutdown()
         cleanup_shm(before)

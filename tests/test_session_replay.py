@@ -334,20 +334,35 @@ def test_replay_ignores_duplicate_and_early_answers():
 
 
 # -- resets --------------------------------------------------------------------------------------
-def test_reset_timeout_cancels_and_retries():
+def test_reset_timeout_cancels_and_retries_with_a_doubling_wait():
+    from ppod_ros.core.sessions.replay_slots import FIRST_RESET_TIMEOUT
+
     sess, _, _, port = make()
     sess.learner_present()
     sess.tick(1.0)
-    sess.tick(1.0 + RESET_TIMEOUT)  # not yet: strictly more than the timeout
+    sess.tick(1.0 + FIRST_RESET_TIMEOUT)  # not yet: strictly more than the timeout
     assert sess.state(0) == "resetting" and port.cancelled == []
-    sess.tick(1.0 + RESET_TIMEOUT + 0.01)
+    sess.tick(1.0 + FIRST_RESET_TIMEOUT + 0.01)
     assert port.cancelled == [0] and sess.state(0) == "waiting_sim" and port.resets == [0]
     assert any("no answer from the reset service" in w for w in warnings(port))
-    sess.on_reset_answer(0, True, str(UID), 6.1)  # the cancelled request's answer, late
+    sess.on_reset_answer(0, True, str(UID), 2.05)  # the cancelled request's answer, late
     assert sess.state(0) == "waiting_sim"
-    sess.tick(6.2)
-    assert port.resets == [0, 0] and sess.state(0) == "resetting"
-    assert sess.stats()["session/reset_timeouts"] == 1
+    # each unanswered try waits twice as long as the one before, up to RESET_TIMEOUT
+    t, waits = 2.1, []
+    for _ in range(5):
+        sess.tick(t)
+        assert sess.state(0) == "resetting"
+        start, n = t, len(port.cancelled)
+        while len(port.cancelled) == n:
+            t = round(t + 0.01, 2)
+            sess.tick(t)
+        waits.append(round(t - start, 1))
+        t = round(t + 0.01, 2)
+    assert waits == [2.0, 4.0, 5.0, 5.0, 5.0] and RESET_TIMEOUT == 5.0
+    assert sess.stats()["session/reset_timeouts"] == 6
+    sess.tick(t)
+    sess.on_reset_answer(0, True, str(UID), t)  # an answer: the next reset starts at the short wait again
+    assert sess.state(0) == "live" and sess._slots[0].reset_tries == 0
 
 
 def test_reset_waits_for_the_service_and_retries_failures():
@@ -446,7 +461,7 @@ def test_lost_source_warnings_are_throttled():
 
 
 def test_a_restarted_simulator_drops_the_episode_at_once_and_resets_with_a_short_timeout():
-    from ppod_ros.core.sessions.replay_slots import RESTART_RESET_TIMEOUT
+    from ppod_ros.core.sessions.replay_slots import FIRST_RESET_TIMEOUT
 
     sess, coord, store, port = make()
     start_live(sess, port)
@@ -458,15 +473,15 @@ def test_a_restarted_simulator_drops_the_episode_at_once_and_resets_with_a_short
     assert store.stats()["dv_size"] == 0 and coord.live_episodes == 0  # the partial episode is gone
     assert sess.state(0) == "resetting" and port.resets == [0, 0] and port.cleared == [0]
     assert any("restarted simulator" in w for w in warnings(port))
-    # the first request may have gone to the dead server: retried after the short timeout ...
-    sess.tick(3.0 + RESTART_RESET_TIMEOUT + 0.05)
+    # the first request (or its answer) may be lost: retried after the short timeout ...
+    sess.tick(3.0 + FIRST_RESET_TIMEOUT + 0.05)
     assert port.cancelled == [0] and sess.state(0) == "waiting_sim"
     sess.tick(4.2)
     assert sess.state(0) == "resetting" and port.resets == [0, 0, 0]
-    # ... and the next one gets the normal timeout (a slow reset is not asked again and again)
-    sess.tick(4.2 + RESTART_RESET_TIMEOUT + 0.5)
+    # ... and the next one waits twice as long (a slow reset is not asked again and again)
+    sess.tick(4.2 + FIRST_RESET_TIMEOUT + 0.5)
     assert sess.state(0) == "resetting" and port.cancelled == [0]
-    sess.tick(4.2 + RESET_TIMEOUT + 0.1)
+    sess.tick(4.2 + 2 * FIRST_RESET_TIMEOUT + 0.05)
     assert port.cancelled == [0, 0]
 
 

@@ -30,19 +30,21 @@ States of one slot and why each transition exists::
   first steps of every slot go unanswered and the sources time out at once;
 * ``waiting_sim`` -> ``resetting``: the simulator's reset service may not be up yet (or restarting),
   so the request is retried on every tick instead of failing the slot;
-* ``resetting`` -> ``waiting_sim``: a failed or malformed answer, or none within ``reset_timeout``
-  (a lost request or a dead simulator), is cancelled and retried rather than blocking the slot;
+* ``resetting`` -> ``waiting_sim``: a failed or malformed answer, or none in time (a lost request
+  or answer, or a dead simulator), is cancelled and retried rather than blocking the slot. The
+  time allowed starts at ``FIRST_RESET_TIMEOUT`` and doubles with each unanswered try up to
+  ``reset_timeout``: an answer is lost whenever the server has not yet matched a new client's
+  response reader ("failed to send response (timeout)" in the simulator's log), which is the rule
+  right after either side (re)started, so a short first wait is what keeps restarts quick, while
+  the doubling keeps a slow but healthy simulator from being asked again and again;
 * ``resetting`` -> ``live``: the answer carries the episode uid; steps and answers that overtook it
   (different writers, different topics) were stashed and are replayed in ``t`` order;
 * ``live`` -> next: the learner's answer to the terminal step carries ``V(s_T)``, so only that
   answer (not the terminal step) ends the episode;
 * ``live``/``resetting``/``waiting_sim`` -> next: a *restarted* simulator (a new publisher on the
   slot's step topic, :meth:`ReplaySession.on_source_restarted`) will never continue the episode it
-  had; the partial episode is dropped at once instead of after ``lost_timeout``, and the first
-  reset request to the new simulator times out after ``RESTART_RESET_TIMEOUT`` instead of
-  ``reset_timeout`` (a request sent before the new server's endpoints matched is lost, and the
-  dead server lingers in the DDS graph until its lease expires; only the first request is
-  shortened, so a slow but healthy reset costs at most one extra reset);
+  had; the partial episode is dropped at once instead of after ``lost_timeout``, and the reset
+  is asked of the new simulator at once, its wait back at ``FIRST_RESET_TIMEOUT``;
 * ``live``/``replay`` -> lost: a source that stops (no step, not even a re-published one, for
   ``lost_timeout``; no progress for ``slot_timeout``) would hold its slot forever; the partial
   episode is dropped (:meth:`Coordinator.source_lost`) and the slot starts over;
@@ -84,8 +86,8 @@ from ppod_ros.core.protocol import ActionMsg, StepMsg
 if TYPE_CHECKING:
     from ppod_ros.core.episode import Episode
 
-RESET_TIMEOUT = 5.0  # s without an answer from the reset service before the request is retried
-RESTART_RESET_TIMEOUT = 1.0  # the same for the first request to a restarted simulator (see on_source_restarted)
+RESET_TIMEOUT = 5.0  # s without an answer from the reset service before the request is retried (at most)
+FIRST_RESET_TIMEOUT = 1.0  # the same for a slot's first try; doubled on each unanswered try up to RESET_TIMEOUT
 WARN_INTERVAL = 10.0  # seconds between two warnings of one kind (the rest are counted)
 MIN_SAVE_INTERVAL = 10.0  # s between two saves triggered by episode counts (a save writes bags)
 STASH_LIMIT = 16  # overtaking steps / answers kept per slot: a few resends' worth, bounded
@@ -219,7 +221,7 @@ class _Slot:
     last_progress: float = 0.0
     last_pub: StepMsg | None = None  # the replayed step served last (re-sent until answered)
     last_pub_time: float = 0.0
-    fast_reset: bool = False  # a restarted simulator: the next reset request times out sooner
+    reset_tries: int = 0  # consecutive reset requests without an answer (their time-out doubles)
 
 
 class ReplaySession:
@@ -351,7 +353,7 @@ class ReplaySession:
         s = self._slots[slot]
         if s.state != "resetting":
             return  # cancelled (timed out) meanwhile
-        s.fast_reset = False
+        s.reset_tries = 0
         if not ok:
             self.counts["reset_failures"] += 1
             self.out.log("warning", f"slot {slot}: the simulator could not start an episode: {message}")
@@ -378,11 +380,10 @@ class ReplaySession:
         """A new simulator process serves the slot (the node saw a new publisher on its step topic).
 
         Whatever the slot's live episode was, its source is gone: the partial episode is dropped now
-        (not after ``lost_timeout``) and a new one is asked of the new simulator; resets time out
-        (the first request only) after ``RESTART_RESET_TIMEOUT``. A replayed episode goes on: it
-        does not involve the simulator."""
+        (not after ``lost_timeout``) and a new one is asked of the new simulator at once, with the
+        first try's short time-out. A replayed episode goes on: it does not involve the simulator."""
         s = self._slots[slot]
-        s.fast_reset = True
+        s.reset_tries = 0
         self.counts["source_restarts"] += 1
         if s.state in ("resetting", "waiting_sim"):
             if s.state == "resetting":
@@ -410,9 +411,9 @@ class ReplaySession:
             elif s.state == "waiting_sim":
                 self._try_reset(s, now)
             elif s.state == "resetting":
-                timeout = min(self.reset_timeout, RESTART_RESET_TIMEOUT) if s.fast_reset else self.reset_timeout
+                timeout = min(self.reset_timeout, FIRST_RESET_TIMEOUT * 2**s.reset_tries)
                 if now - s.since > timeout:
-                    s.fast_reset = False
+                    s.reset_tries += 1
                     self.out.cancel_reset(s.index)
                     s.state = "waiting_sim"  # retried on the next tick
                     self.counts["reset_timeouts"] += 1
