@@ -20,9 +20,10 @@ at several snapshots and at the end (the paper's Figure S1), with a GIF of one f
 Per update the history records the success rate over the last 100 live episodes, the mean return
 and length, rho, phi, |D_R|, |D_V|, the replay share of the frames, the entropy and the critic's
 max V on the demonstration's states. ``OUT/<method>_s<seed>.json`` holds each run's curve,
-``OUT/summary.json`` per method ``final_success`` (a list, one per seed), ``frames`` and
-``frames_to_0.5``, and ``OUT/success.png`` the mean/min/max success over seeds. Run it alone on
-the machine: the load average at the start and end of each run is recorded.
+``OUT/summary.json`` per method ``final_success`` (a list, one per seed), ``frames``,
+``frames_to_0.5``, ``frames_to_0.9`` and ``best_success``, and ``OUT/success.png`` the
+mean/min/max success over seeds. Run it alone on the machine: the load average at the start
+and end of each run is recorded.
 """
 
 from __future__ import annotations
@@ -159,6 +160,14 @@ def summarise(out: Path, task: str, methods, seeds) -> dict:
             "final_success": [r["final_success"] for r in runs],
             "frames": [r["frames"] for r in runs],
             "frames_to_0.5": [frames_to(r["history"], 0.5) for r in runs],
+            "frames_to_0.9": [frames_to(r["history"], 0.9) for r in runs],
+            "best_success": [
+                max(
+                    (h["success_rate"] for h in r["history"] if h.get("success_rate") == h.get("success_rate")),
+                    default=None,
+                )
+                for r in runs
+            ],
         }
         evals = [json.loads(p.read_text()) for s in seeds if (p := out / f"eval_{m}_s{s}.json").exists()]
         if evals:
@@ -221,7 +230,8 @@ def main(argv: list[str] | None = None) -> int:
                 run_one(args.task, m, seed, args.frames, out, args.checkpoint_every, args.extra, args.snapshot_every)
             if args.evaluate:
                 evaluate_run(args.task, m, seed, out)
-    s = summarise(out, args.task, args.methods, args.seeds)
+    seeds = sorted({int(p.stem.split("_s")[1]) for p in out.glob("*_s*.json") if p.stem.split("_s")[1].isdigit()})
+    s = summarise(out, args.task, list(METHODS), seeds)  # every run there, not only this invocation's
     print(json.dumps(s["methods"], indent=1))
     return 0
 
