@@ -143,6 +143,8 @@ class LearnerNode(Node):
         d.update({f"dropped/{k}": v for k, v in self.reject.counts.items()})
         d.update({f"dropped/learner_{k}": v for k, v in self.learner.rejected.items()})
         d["dropped/unpaired"] = self.inputs.pairer.dropped
+        waits = getattr(self.learner, "update_waits_for", dict)()
+        d["update_waits_for"] = " ".join(f"{k}:{n}" for k, n in waits.items())  # slot:rows, while others are held
         d["done"] = self.learner.done
         return d
 

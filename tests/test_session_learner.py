@@ -320,3 +320,22 @@ def test_real_learner_rejected_step_is_welcome_again():
     assert learner.rejected["step"] == 2 and s.duplicates == 0 and port.keys() == [(0, (5, 0))]
     s.offer(0, obs_step(env, 5, 1), 3.0)
     assert port.keys()[-1] == (0, (5, 1))
+
+
+def test_real_learner_start_sent_to_a_held_slot_is_welcome_again_after_the_update():
+    """A new episode's t = 0 reaches a slot that holds an earlier step (its source abandoned that
+    episode): the learner refuses it, and it must not count as received, or its re-sends would be
+    taken for duplicates forever and the slot would never be answered again."""
+    learner, env = real_learner(2, 2)
+    port = FakePort()
+    s = BatchSession(learner, 2, 0.0, port, now=0.0)
+    for t in range(3):  # slot 0 fills (2 rows) and its t = 2 is held
+        s.offer(0, obs_step(env, 1, t), float(t))
+    assert 0 in learner.held
+    s.offer(0, obs_step(env, 7, 0), 3.0)  # the source moved on to episode 7
+    assert learner.rejected["step"] == 1 and (0, (7, 0)) not in port.keys()
+    for t in range(3):  # slot 1 fills: the update runs and answers the held (1, 2)
+        s.offer(1, obs_step(env, 2, t), 4.0 + t)
+    assert learner.updates == 1 and (0, (1, 2)) in port.keys()
+    s.offer(0, obs_step(env, 7, 0), 8.0)  # the re-send of (7, 0): a new step, answered
+    assert port.keys()[-1] == (0, (7, 0)) and s.duplicates == 0

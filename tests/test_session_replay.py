@@ -150,12 +150,12 @@ def test_live_episode_from_reset_to_end_is_recorded():
     assert port.published == []  # live steps are the simulator's to publish
 
 
-def test_live_episode_must_begin_at_t0():
+def test_a_live_episode_not_seen_from_t0_is_not_recorded():
     sess, coord, _, port = make()
     start_live(sess, port)
     sess.on_step(0, step(1), 2.0)
     assert [k for k, _ in port.rejected] == ["not_pending"]
-    assert sess.last_step(0) is None and coord.calls["observe_step"] == 0
+    assert sess.last_step(0) == (UID, 1) and coord.calls["observe_step"] == 0  # followed, not recorded
 
 
 def test_reset_answer_from_within_request_reset():
@@ -246,15 +246,38 @@ def test_steps_before_the_reset_answer_are_stashed_and_replayed_in_t_order():
     assert port.rejected == []
 
 
-def test_only_the_last_16_stashed_steps_are_kept():
-    sess, _, _, port = make()
+def test_only_the_last_stashed_steps_are_kept_and_an_episode_begun_unseen_is_followed_to_its_end():
+    sess, coord, store, port = make(stash_limit=16)
     sess.learner_present()
     sess.tick(1.0)
     for t in range(20):
         sess.on_step(0, step(t), 1.1)
     sess.on_reset_answer(0, True, str(UID), 1.2)
-    # t = 0..3 were dropped, so the episode cannot begin: every kept step is rejected
-    assert len(port.rejected) == 16 and "t = 4" in port.rejected[0][1]
+    # t = 0..3 were dropped: the episode cannot be recorded (one rejection), but it is followed
+    assert len(port.rejected) == 1 and "t = 4" in port.rejected[0][1]
+    assert sess.state(0) == "live" and sess.last_step(0) == (UID, 19) and coord.calls["observe_step"] == 0
+    sess.on_action(0, act(19), 1.3)
+    sess.on_step(0, step(20, reward=1.0, done=True), 1.4)
+    sess.on_action(0, act(20), 1.5)  # its end: dropped as lost at once, the slot starts over
+    st = sess.stats()
+    assert st["session/unrecorded"] == 1 and st["session/lost"] == 1 and sess.state(0) == "resetting"
+    assert coord.live_episodes == 0 and store.stats()["dr_size"] == 0 and coord.calls["observe_action"] == 0
+
+
+def test_a_full_answer_stash_drops_the_oldest_so_the_episode_end_is_kept():
+    sess, coord, store, port = make(answer_stash_limit=2)
+    start_live(sess, port)
+    sess.on_step(0, step(0), 2.0)
+    sess.on_action(0, act(0), 2.05)
+    for t in (1, 2, 3):  # the recorder lags: three answers overtake their steps, two are kept
+        sess.on_action(0, act(t), 2.1)
+    assert sess.stats()["session/answers_stash_full"] == 1
+    sess.on_step(0, step(1), 2.2)
+    sess.on_step(0, step(2), 2.3)
+    sess.on_step(0, step(3, reward=1.0, done=True), 2.4)  # its answer was kept: the episode ends
+    assert coord.live_episodes == 1 and sess.state(0) == "resetting"
+    ep = store.dr_episodes()[0]
+    assert np.isnan(ep.values[1]) and np.allclose(ep.values[[0, 2, 3]], [0.1, 0.3, 0.4])  # a_1's was dropped
 
 
 def test_answers_that_overtake_their_step_are_stashed():
@@ -504,16 +527,16 @@ def test_a_restarted_simulator_while_resetting_is_asked_again_and_replays_go_on(
 
 
 def test_inputs_for_other_episodes_and_a_full_stash_are_counted():
-    sess, _, _, port = make(stash_limit=2)
+    sess, _, _, port = make(answer_stash_limit=2)
     start_live(sess, port)
     sess.on_step(0, step(0), 2.0)
     sess.on_action(0, act(0, uid=UID + 1), 2.1)  # a bad uid
     sess.on_step(0, step(0, uid=UID + 1), 2.2)  # a step of an episode the slot does not run
-    for t in (1, 2, 3):  # answers for steps not seen yet: two are stashed, the third is dropped
+    for t in (1, 2, 3):  # answers for steps not seen yet: the stash keeps two, the oldest goes
         sess.on_action(0, act(t), 2.3)
     st = sess.stats()
     assert st["session/answers_other_episode"] == 1 and st["session/steps_other_episode"] == 1
-    assert st["session/actions_stashed"] == 2 and st["session/answers_stash_full"] == 1
+    assert st["session/actions_stashed"] == 3 and st["session/answers_stash_full"] == 1
 
 
 def test_without_resends_silence_is_not_loss():

@@ -281,6 +281,14 @@ class Learner:
         self.held.clear()
 
     # ------------------------------------------------------------------------------------------
+    def update_waits_for(self) -> dict[int, int]:
+        """While some slots are held for the update: the slots it still waits for, with the rows
+        each has of ``num_steps`` (empty when nothing is held). A slot that stays here while its
+        source is quiet is what stalls training."""
+        if not self.held:
+            return {}
+        return {k: int(self.storage.ptr[k]) for k in range(self.num_slots) if k not in self.held}
+
     def stats(self) -> dict:
         s = {"frames": self.frames, "updates": self.updates, "fps": self.fps, "adopted": self.adopted}
         s.update({f"loss/{k}": v for k, v in self.last_update_stats.items()})

@@ -21,7 +21,10 @@ of a step still held for the update is only counted, its answer comes with the u
 Also: a step older than the slot's last one in the same episode is stale (a late re-publish) and
 dropped; a second step for a slot that already has one waiting forces the earlier one to be answered
 first, so a slot's steps reach the learner in order; a step the learner rejected does not count as
-received, so the step the learner expects is still welcome (and is not taken for a duplicate).
+received, so the step the learner expects is still welcome (and is not taken for a duplicate). A
+step counts as received only if the learner answered or holds *that* step: a new episode's start
+sent to a slot that holds an earlier step is refused, and taking it as received would leave the
+slot waiting for an answer that never comes (its re-sends taken for duplicates).
 
 Time is passed in (``now``, monotonic seconds) so all of this is tested deterministically; the flush
 timer itself lives in the node, behind :class:`BatchPort`.
@@ -37,12 +40,22 @@ from ppod_ros.core.protocol import ActionMsg, StepMsg
 Key = tuple[int, int]
 
 
+def _key(x) -> Key | None:
+    """The step key of an answer (ActionMsg) or of a held entry (the step, or a tuple starting with it)."""
+    if x is None:
+        return None
+    if isinstance(x, tuple):
+        x = x[0]
+    return getattr(x, "key", None)
+
+
 class BatchLearner(Protocol):
     """What the session needs of :class:`ppod_ros.algo.learner.Learner`."""
 
     @property
     def held(self) -> Mapping[int, object]:
-        """Slots whose step is held until after the update (answered by a later ``act``)."""
+        """Slots whose step is held until after the update (answered by a later ``act``): the step
+        (a :class:`StepMsg`, or a tuple whose first item is it)."""
         ...
 
     @property
@@ -180,10 +193,11 @@ class BatchSession:
         self.steps_in += len(msgs)
         answers = self.learner.act(msgs)
         held = self.learner.held
-        for k in msgs:
-            if k not in answers and k not in held:
-                # rejected by the learner (e.g. does not follow the slot's pending step): it does not
-                # count as received, so the step it expects is still welcome
+        for k, m in msgs.items():
+            if not (_key(answers.get(k)) == m.key or _key(held.get(k)) == m.key):
+                # rejected by the learner (e.g. does not follow the slot's pending step, or the slot
+                # holds an earlier step for the update, whose answer may even be among ``answers``):
+                # it does not count as received, so the step it expects is still welcome
                 self._last_in[k] = previous[k]
                 self._done_slots.discard(k)
         for k, a in answers.items():  # may include held slots released by an update

@@ -58,9 +58,18 @@ Stream rules (why, in a line each):
 
 * a live step with ``t`` not above the last one is the source re-publishing its unanswered step: it
   proves the source alive (heartbeat) but is no progress, so a stuck slot still hits ``slot_timeout``;
-* a live episode must begin at ``t == 0``: anything else is a stale or foreign stream (rejected);
-* an answer for a step not seen yet overtook it (up to ``stash_limit``, first ones kept) and is
-  consumed when its step comes; an answer to an earlier step still records that step's value;
+* a live episode is recorded only from ``t == 0`` (a first step with a later ``t`` is rejected for
+  the recorder, and the episode followed without recording: see below);
+* an answer for a step not seen yet overtook it and is consumed when its step comes; an answer to
+  an earlier step still records that step's value. The replay node records passively and can lag
+  far behind the lockstep loop, with one topic's backlog ahead of another's, so up to
+  ``answer_stash_limit`` answers are kept per slot and, beyond, the *oldest* is dropped (that
+  step's value is then unknown): the newest may be the answer to the episode's last step, and
+  without it the slot would wait for ``slot_timeout`` (measured: 60 s stalls of every update on
+  sparse LunarLander with 64-step rollouts, when the newest was dropped);
+* a live episode whose first steps were missed (more steps came before the reset answer than the
+  stash keeps) cannot be recorded, but it is followed to its end all the same (``unrecorded``):
+  dropped as a lost episode when the answer to its last step comes, not after ``slot_timeout``;
 * steps arriving while the reset answer is on its way are kept (the last ``stash_limit``) and
   replayed in ``t`` order once the uid is known; a stashed answer that ends the episode stops
   that replay (the node before this session fed the remaining stashed steps to the next episode);
@@ -90,7 +99,8 @@ RESET_TIMEOUT = 5.0  # s without an answer from the reset service before the req
 FIRST_RESET_TIMEOUT = 1.0  # the same for a slot's first try; doubled on each unanswered try up to RESET_TIMEOUT
 WARN_INTERVAL = 10.0  # seconds between two warnings of one kind (the rest are counted)
 MIN_SAVE_INTERVAL = 10.0  # s between two saves triggered by episode counts (a save writes bags)
-STASH_LIMIT = 16  # overtaking steps / answers kept per slot: a few resends' worth, bounded
+STASH_LIMIT = 64  # steps kept per slot while the reset answer is on its way (they carry observations)
+ANSWER_STASH_LIMIT = 256  # answers kept per slot that overtook their step (small: a key and a few numbers)
 LEARNER_WAIT_LOG_AFTER = 10.0  # s of waiting for the learner before saying so (once)
 
 STATES = ("idle", "waiting_sim", "resetting", "live", "replay")
@@ -216,6 +226,7 @@ class _Slot:
     last_action: tuple[int, int] | None = None  # last answer consumed
     stash_steps: list[StepMsg] = field(default_factory=list)  # steps seen while the reset answer is on its way
     stash_actions: dict[tuple[int, int], ActionMsg] = field(default_factory=dict)  # answers that overtook their step
+    unrecorded: bool = False  # the live episode's start was missed: followed to its end, not recorded
     since: float = 0.0  # time of entering the current state
     last_heard: float = 0.0
     last_progress: float = 0.0
@@ -250,6 +261,7 @@ class ReplaySession:
         save_every_s: float = 0.0,
         min_save_interval: float = MIN_SAVE_INTERVAL,
         stash_limit: int = STASH_LIMIT,
+        answer_stash_limit: int = ANSWER_STASH_LIMIT,
         learner_wait_log_after: float = LEARNER_WAIT_LOG_AFTER,
         replay_factory: Callable[[Episode], ReplayServer] | None = None,
         now: float = 0.0,
@@ -266,6 +278,7 @@ class ReplaySession:
         self.slot_timeout = float(slot_timeout) if float(slot_timeout) > 0 else float("inf")
         self.reset_timeout = float(reset_timeout)
         self.stash_limit = int(stash_limit)
+        self.answer_stash_limit = int(answer_stash_limit)
         self.learner_wait_log_after = float(learner_wait_log_after)
         self.replay_factory = replay_factory or _replay_slot
         self.save_policy = SavePolicy(save_every_episodes, save_every_s, min_save_interval, now=now)
@@ -335,11 +348,11 @@ class ReplaySession:
             self.counts["answers_other_episode"] += 1  # an episode that is over (a re-send), or a bad uid
             return
         if s.state == "resetting" or (s.state == "live" and (s.last_step is None or a.t > s.last_step[1])):
-            if len(s.stash_actions) < self.stash_limit:
-                s.stash_actions[a.key] = a  # overtook its step (or the reset answer)
-                self.counts["actions_stashed"] += 1
-            else:
+            if a.key not in s.stash_actions and len(s.stash_actions) >= self.answer_stash_limit:
+                del s.stash_actions[min(s.stash_actions, key=lambda k: k[1])]  # the oldest: see the module doc
                 self.counts["answers_stash_full"] += 1
+            s.stash_actions[a.key] = a  # overtook its step (or the reset answer)
+            self.counts["actions_stashed"] += 1
             return
         if s.state == "live":
             self._live_action(s, a, now)
@@ -474,6 +487,7 @@ class ReplaySession:
         s.last_step = s.last_action = None
         s.last_step_done = False
         s.stash_steps, s.stash_actions = [], {}
+        s.unrecorded = False
         s.last_pub = None
         s.since = s.last_progress = s.last_heard = now
         if d.kind == "live":
@@ -509,8 +523,9 @@ class ReplaySession:
             return  # re-published (the source's heartbeat), not progress
         if s.last_step is None and step.t != 0:
             self.out.reject("not_pending", f"slot {s.index}: live episode {s.uid} began with t = {step.t}")
-            return
-        self.coord.observe_step(s.index, step)
+            s.unrecorded = True  # followed to its end (see the module doc)
+        if not s.unrecorded:
+            self.coord.observe_step(s.index, step)
         s.last_step = step.key
         s.last_step_done = step.done
         s.last_progress = now
@@ -524,10 +539,16 @@ class ReplaySession:
         if a.key != s.last_step:
             # Overtaken by the next step (the sim and the learner are different writers): the
             # value of the earlier step still goes into the record.
-            self.coord.observe_action(s.index, a)
+            if not s.unrecorded:
+                self.coord.observe_action(s.index, a)
             return
         s.last_action = a.key
         s.last_progress = s.last_heard = now  # the source owes the next step from now on
+        if s.unrecorded:
+            if s.last_step_done:
+                self.counts["unrecorded"] += 1
+                self._lost(s, now)
+            return
         self.coord.observe_action(s.index, a)
         if s.last_step_done:
             self._episode_over(s, now)
