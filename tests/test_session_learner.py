@@ -322,20 +322,41 @@ def test_real_learner_rejected_step_is_welcome_again():
     assert port.keys()[-1] == (0, (5, 1))
 
 
-def test_real_learner_start_sent_to_a_held_slot_is_welcome_again_after_the_update():
-    """A new episode's t = 0 reaches a slot that holds an earlier step (its source abandoned that
-    episode): the learner refuses it, and it must not count as received, or its re-sends would be
-    taken for duplicates forever and the slot would never be answered again."""
+def test_real_learner_start_sent_to_a_held_slot_replaces_the_held_step():
+    """A new episode's t = 0 reaches a slot that holds an earlier step (its source gave that episode
+    up: a restarted replay node): the start is held instead and answered by the update; the given-up
+    step is never answered. A step of the old episode is still refused, and a refused step does not
+    count as received (its re-sends would be taken for duplicates of an answer that never comes)."""
     learner, env = real_learner(2, 2)
     port = FakePort()
     s = BatchSession(learner, 2, 0.0, port, now=0.0)
     for t in range(3):  # slot 0 fills (2 rows) and its t = 2 is held
         s.offer(0, obs_step(env, 1, t), float(t))
     assert 0 in learner.held
+    s.offer(0, obs_step(env, 1, 3), 2.5)  # refused: the held step is not answered yet
+    assert learner.rejected["step"] == 1
     s.offer(0, obs_step(env, 7, 0), 3.0)  # the source moved on to episode 7
-    assert learner.rejected["step"] == 1 and (0, (7, 0)) not in port.keys()
-    for t in range(3):  # slot 1 fills: the update runs and answers the held (1, 2)
+    assert learner.held[0][0].key == (7, 0) and learner.replaced_held == 1
+    assert learner.storage.truncated[1, 0]  # the share ends at the given-up step, bootstrapped
+    s.offer(0, obs_step(env, 7, 0), 3.5)  # its re-send: a duplicate of a held step, counted
+    assert s.duplicates == 1
+    for t in range(3):  # slot 1 fills: the update runs and answers (7, 0), never (1, 2)
         s.offer(1, obs_step(env, 2, t), 4.0 + t)
-    assert learner.updates == 1 and (0, (1, 2)) in port.keys()
-    s.offer(0, obs_step(env, 7, 0), 8.0)  # the re-send of (7, 0): a new step, answered
-    assert port.keys()[-1] == (0, (7, 0)) and s.duplicates == 0
+    assert learner.updates == 1 and (0, (7, 0)) in port.keys() and (0, (1, 2)) not in port.keys()
+    s.offer(0, obs_step(env, 7, 1), 8.0)
+    assert port.keys()[-1] == (0, (7, 1))
+
+
+def test_real_learner_start_on_a_full_slot_after_a_restart_is_held_not_a_crash():
+    """After drop_in_flight (a resumed learner node) a slot's share may be full with nothing held:
+    its next episode's start is held (the step after it could not be stored)."""
+    learner, env = real_learner(2, 2)
+    for t in range(3):
+        learner.act({0: obs_step(env, 1, t)})
+    learner.drop_in_flight()
+    assert learner.storage.env_full(0) and not learner.held
+    assert learner.act({0: obs_step(env, 5, 0)}) == {} and learner.held[0][0].key == (5, 0)
+    assert learner.storage.truncated[1, 0]
+    for t in range(3):
+        learner.act({1: obs_step(env, 2, t)})
+    assert learner.updates == 1 and not learner.held

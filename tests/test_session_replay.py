@@ -368,10 +368,10 @@ def test_reset_timeout_cancels_and_retries_with_a_doubling_wait():
     sess.tick(1.0 + FIRST_RESET_TIMEOUT + 0.01)
     assert port.cancelled == [0] and sess.state(0) == "waiting_sim" and port.resets == [0]
     assert any("no answer from the reset service" in w for w in warnings(port))
-    sess.on_reset_answer(0, True, str(UID), 2.05)  # the cancelled request's answer, late
+    sess.on_reset_answer(0, True, str(UID), 1.0 + FIRST_RESET_TIMEOUT + 0.02)  # the cancelled request's answer, late
     assert sess.state(0) == "waiting_sim"
     # each unanswered try waits twice as long as the one before, up to RESET_TIMEOUT
-    t, waits = 2.1, []
+    t, waits = round(1.0 + FIRST_RESET_TIMEOUT + 0.05, 2), []
     for _ in range(5):
         sess.tick(t)
         assert sess.state(0) == "resetting"
@@ -381,7 +381,7 @@ def test_reset_timeout_cancels_and_retries_with_a_doubling_wait():
             sess.tick(t)
         waits.append(round(t - start, 1))
         t = round(t + 0.01, 2)
-    assert waits == [2.0, 4.0, 5.0, 5.0, 5.0] and RESET_TIMEOUT == 5.0
+    assert waits == [min(RESET_TIMEOUT, FIRST_RESET_TIMEOUT * 2**i) for i in range(1, 6)]
     assert sess.stats()["session/reset_timeouts"] == 6
     sess.tick(t)
     sess.on_reset_answer(0, True, str(UID), t)  # an answer: the next reset starts at the short wait again

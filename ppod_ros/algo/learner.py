@@ -108,6 +108,7 @@ class Learner:
         self.pending: list[_Pending | None] = [None] * num_slots
         self.joined = [False] * num_slots  # the slot's current episode has been seen since the start
         self.adopted = 0  # episodes joined mid-way (see act)
+        self.replaced_held = 0  # held steps given up for a new episode's start (see act)
         self.held: dict[int, tuple[StepMsg, np.ndarray, bool]] = {}
         self.last_values = np.zeros(num_slots, dtype=np.float32)
         self.frames = 0  # transitions trained on (live and replayed alike)
@@ -132,6 +133,14 @@ class Learner:
         if self.logger is not None and self.rejected[kind] == 1:
             self.logger(f"dropped {kind}: {detail} (further drops of this kind are counted, not logged)")
 
+    def _truncate_last(self, slot: int, value: float) -> None:
+        """End the slot's last stored transition by a time-limit truncation bootstrapped with
+        ``value``, unless it already ends an episode."""
+        t = int(self.storage.ptr[slot]) - 1
+        if t >= 0 and not (self.storage.terminated[t, slot] or self.storage.truncated[t, slot]):
+            self.storage.truncated[t, slot] = True
+            self.storage.final_values[t, slot] = value
+
     def _abandon(self, slot: int) -> None:
         """The slot's episode stopped without an end flag (its source was lost): treat the last
         stored transition as a time-limit truncation bootstrapped with the value of the state it
@@ -151,8 +160,15 @@ class Learner:
                 self._reject("slot", f"slot {slot} outside 0..{self.num_slots - 1}")
                 continue
             if slot in self.held:
-                self._reject("step", f"slot {slot} sent {msg.key} while its step {self.held[slot][0].key} is held")
-                continue
+                if msg.t != 0:
+                    self._reject("step", f"slot {slot} sent {msg.key} while its step {self.held[slot][0].key} is held")
+                    continue
+                # A new episode: its source gave up the held one (a restarted replay node, a lost
+                # source). The held step is never answered; the transition into it ends the slot's
+                # share, truncated and bootstrapped with its value, and the new start is held instead.
+                del self.held[slot]
+                self._truncate_last(slot, float(self.last_values[slot]))
+                self.replaced_held += 1
             obs = np.asarray(msg.obs)
             if msg.t == 0:
                 if self.pending[slot] is not None:
@@ -218,8 +234,12 @@ class Learner:
 
         out: dict[int, ActionMsg] = {}
         for i, (slot, msg, stacked, start) in enumerate(ready):
-            if not start and self.storage.env_full(slot):
+            if self.storage.env_full(slot):
                 # This slot's share is full: keep s_T's old-policy value for GAE, answer after the update.
+                # (A start too: it closes nothing, but the step after it could not be stored. Its
+                # slot's last transition then ends an episode, or is truncated here.)
+                if start:
+                    self._truncate_last(slot, float(self.storage.values[int(self.storage.ptr[slot]) - 1, slot]))
                 self.last_values[slot] = values[i]
                 self.held[slot] = (msg, stacked, start)
                 self.pending[slot] = None
@@ -290,7 +310,13 @@ class Learner:
         return {k: int(self.storage.ptr[k]) for k in range(self.num_slots) if k not in self.held}
 
     def stats(self) -> dict:
-        s = {"frames": self.frames, "updates": self.updates, "fps": self.fps, "adopted": self.adopted}
+        s = {
+            "frames": self.frames,
+            "updates": self.updates,
+            "fps": self.fps,
+            "adopted": self.adopted,
+            "replaced_held": self.replaced_held,
+        }
         s.update({f"loss/{k}": v for k, v in self.last_update_stats.items()})
         return s
 

@@ -96,7 +96,7 @@ if TYPE_CHECKING:
     from ppod_ros.core.episode import Episode
 
 RESET_TIMEOUT = 5.0  # s without an answer from the reset service before the request is retried (at most)
-FIRST_RESET_TIMEOUT = 1.0  # the same for a slot's first try; doubled on each unanswered try up to RESET_TIMEOUT
+FIRST_RESET_TIMEOUT = 0.5  # the same for a slot's first try; doubled on each unanswered try up to RESET_TIMEOUT
 WARN_INTERVAL = 10.0  # seconds between two warnings of one kind (the rest are counted)
 MIN_SAVE_INTERVAL = 10.0  # s between two saves triggered by episode counts (a save writes bags)
 STASH_LIMIT = 64  # steps kept per slot while the reset answer is on its way (they carry observations)
