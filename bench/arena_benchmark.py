@@ -56,6 +56,10 @@ def run_one(
     task: str, method: str, seed: int, frames: int, out: Path, every: int, extra: list[str], snapshot_every: int = 0
 ) -> dict:
     run_dir = out / "runs" / f"{method}_s{seed}"
+    done = out / f"{method}_s{seed}.json"
+    if done.exists() and json.loads(done.read_text()).get("frames", 0) >= frames:
+        print(f"[{method} s{seed}] already at {frames} frames: kept as it is", flush=True)
+        return json.loads(done.read_text())  # a sitting with no frames to go would report no episodes
     resume = (run_dir / "checkpoint.pt").exists()
     sets = [*METHODS[method], f"seed={seed}", f"log.checkpoint_every={every}", "log.progress=false", *extra]
     if snapshot_every > 0:
