@@ -146,10 +146,8 @@ class Learner:
         stored transition as a time-limit truncation bootstrapped with the value of the state it
         reached, so GAE never bootstraps across into the next episode."""
         p = self.pending[slot]
-        t = int(self.storage.ptr[slot]) - 1
-        if p is not None and t >= 0 and not p.start:
-            self.storage.truncated[t, slot] = True
-            self.storage.final_values[t, slot] = p.value
+        if p is not None and not p.start:
+            self._truncate_last(slot, p.value)
         self.pending[slot] = None
 
     def act(self, msgs: dict[int, StepMsg]) -> dict[int, ActionMsg]:
