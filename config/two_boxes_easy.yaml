@@ -6,6 +6,7 @@
     task: two_boxes_easy
     env_id: ppod_ros/TwoBoxesEasy-v0
     num_envs: 14
+    env_processes: 2  # ppod train: the envs step in 2 worker processes (docs/arenas.md, "Training throughput")
     seed: 0
     algo: ppod
     total_frames: 20000000

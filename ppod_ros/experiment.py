@@ -18,9 +18,11 @@ Nothing is assembled anywhere else, so a config key means the same thing with an
 
 from __future__ import annotations
 
+import ctypes
 import json
 import os
 import random
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -59,6 +61,41 @@ def torch_threads(cfg: Config, obs_space: gym.spaces.Space, shares_machine: bool
     if shares_machine and (os.cpu_count() or 1) <= 4:
         return 1
     return None
+
+
+def tune_allocator() -> bool:
+    """Keep freed memory in glibc's heap for reuse instead of returning it to the kernel.
+
+    glibc serves an allocation above its mmap threshold with a fresh mapping and unmaps it on
+    free, and trims the heap's free top beyond 128 KB. A PPO update of a camera task allocates and
+    frees hundreds of megabytes per minibatch, so by default every pass faults in and zeroes new
+    pages: 10 M page faults and 29 s of system time in a 66 s update of one_box_easy
+    (``bench/update_speed.py``; 0.6 M and 2.6 s in 50 s with this and the CNN in chunks). With the
+    threshold fixed at its maximum (32 MB; the model's frame chunks stay below it) and the trim
+    threshold at 1 GiB, the memory is reused. Returns whether it applied (glibc only)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc
+        return False
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    return bool(mallopt(m_mmap_threshold, 32 << 20)) and bool(mallopt(m_trim_threshold, 1 << 30))
+
+
+def update_threads(cfg: Config, obs_space: gym.spaces.Space) -> int | None:
+    """The torch intra-op thread count during the PPO update; ``None``: the acting count.
+
+    ``torch_update_threads`` > 0 wins. Auto: every core for camera observations, since every slot
+    waits for the update (the sims and the replay node are idle then, so its threads spin against
+    nobody); the acting count for vector observations.
+    """
+    if cfg.torch_update_threads > 0:
+        return cfg.torch_update_threads
+    if len(obs_space.shape or ()) != 3:
+        return None
+    return os.cpu_count() or None
 
 
 def make_env(cfg: Config) -> gym.Env:
@@ -182,6 +219,8 @@ class Experiment:
         n = torch_threads(self.cfg, self.obs_space, self.shares_machine)
         if n is not None:
             torch.set_num_threads(n)
+        if len(self.obs_space.shape or ()) == 3:  # camera tasks: large frame tensors
+            tune_allocator()
         self._torch_ready = True
 
     def learner(self, num_slots: int, logger: Log | None = None) -> Learner:
@@ -199,6 +238,7 @@ class Experiment:
             total_frames=cfg.total_frames,
             bc_on_replays=self.algo.bc_on_replays,
             logger=logger,
+            update_threads=update_threads(cfg, self.obs_space),
         )
         if self.algo.reward == "gail":
             learner.reward_transform = self._gail_reward(learner)

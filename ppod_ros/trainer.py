@@ -46,7 +46,14 @@ class Trainer:
         self.exp: Experiment = build(cfg, log=log)
         write_params_file(cfg, self.exp.run_dir / "config.yaml", "written by `ppod train`: this run's configuration")
         self.n = cfg.num_envs
-        self.envs = [self.exp.env() for _ in range(self.n)]
+        self.pool = None  # EnvWorkers when env_processes > 0: the live slots step in worker processes
+        if cfg.env_processes > 0:
+            from ppod_ros.algo.env_workers import EnvWorkers, live_seeds
+
+            self.pool = EnvWorkers(cfg, live_seeds(cfg, range(self.n)), cfg.env_processes)
+            self.envs = []
+        else:
+            self.envs = [self.exp.env() for _ in range(self.n)]
         self.store = self.exp.store()
         self.coord = self.exp.coordinator(self.store, self.n)
         self.learner = self.exp.learner(self.n, logger=log)
@@ -54,7 +61,10 @@ class Trainer:
         # the demonstrations as the learner sees them, for the critic's max V on them in the history
         self._demo_seqs = demo_sequences(self.store.demos(), self.learner.k)
         # Same seeding as sim_node: slot k gets seed * 1000 + k.
-        self.lives = [LiveSlot(env, seed=cfg.seed * 1000 + i) for i, env in enumerate(self.envs)]
+        if self.pool is not None:
+            self.lives: list = [self.pool.slots[i] for i in range(self.n)]
+        else:
+            self.lives = [LiveSlot(env, seed=cfg.seed * 1000 + i) for i, env in enumerate(self.envs)]
         self.sources: list = [None] * self.n
         self.msgs: dict = {}
         # A checkpoint is due after an update, but it is written at the top of the next loop turn:
@@ -65,23 +75,67 @@ class Trainer:
         self._progress = None
 
     # -- episodes ---------------------------------------------------------------------------
-    def _start(self, slot: int):
+    def _start(self, slot: int, msgs: dict) -> None:
+        """Start the slot's next episode from the source the coordinator picks; its first step goes
+        into ``msgs`` (a slot in a worker process sends it with the others, in :meth:`_collect`)."""
         d = self.coord.next_source(slot)
-        src: LiveSlot | ReplaySlot
         if d.kind == "live":
             src = self.lives[slot]
         else:
             assert d.episode is not None, "a replay decision carries its episode"
             src = ReplaySlot(d.episode)
         self.sources[slot] = src
+        if getattr(src, "remote", False):
+            src.submit_start()
+            return
         msg = src.start()
         self.coord.observe_step(slot, msg)
-        return msg
+        msgs[slot] = msg
+
+    def _collect(self, msgs: dict) -> dict:
+        """The steps of the slots in worker processes join ``msgs``, in slot order (the learner
+        batches them in that order, so the run does not depend on where the envs step)."""
+        if self.pool is not None:
+            for slot, m in self.pool.collect().items():
+                self.coord.observe_step(slot, m)
+                msgs[slot] = m
+        return dict(sorted(msgs.items()))
+
+    def _route(self, actions: dict) -> dict:
+        """Pass each action to its slot's source; the steps that come back at once (replays, envs
+        in this process) are returned, the others are sent to the worker processes."""
+        msgs: dict = {}
+        for slot, a in actions.items():
+            self.coord.observe_action(slot, a)
+            src = self.sources[slot]
+            if src.done:
+                self.coord.episode_finished(slot)
+                self._start(slot, msgs)
+            elif getattr(src, "remote", False):
+                src.submit_step(a)
+            else:
+                m = src.step(a)
+                self.coord.observe_step(slot, m)
+                msgs[slot] = m
+        return msgs
+
+    def _turn(self) -> None:
+        """Lockstep: answer every pending step, then step every slot."""
+        actions = self.learner.act(self.msgs)
+        if not actions:  # in process every step is answered, held ones by the update
+            raise RuntimeError(
+                f"the learner answered none of the {len(self.msgs)} pending steps "
+                f"(rejected: {self.learner.rejected}); the run cannot go on"
+            )
+        self.msgs = self._collect(self._route(actions))
 
     # -- loop -------------------------------------------------------------------------------
     def run(self) -> dict:
         if not self.msgs:
-            self.msgs = {s: self._start(s) for s in range(self.n)}
+            msgs: dict = {}
+            for s in range(self.n):
+                self._start(s, msgs)
+            self.msgs = self._collect(msgs)
         t0 = time.perf_counter()
         self._open_progress()
         try:
@@ -89,24 +143,7 @@ class Trainer:
                 if self._checkpoint_due:
                     self._checkpoint_due = False
                     self.save_checkpoint()
-                actions = self.learner.act(self.msgs)
-                if not actions:  # in process every step is answered, held ones by the update
-                    raise RuntimeError(
-                        f"the learner answered none of the {len(self.msgs)} pending steps "
-                        f"(rejected: {self.learner.rejected}); the run cannot go on"
-                    )
-                msgs = {}
-                for slot, a in actions.items():
-                    self.coord.observe_action(slot, a)
-                    src = self.sources[slot]
-                    if src.done:
-                        self.coord.episode_finished(slot)
-                        msgs[slot] = self._start(slot)
-                    else:
-                        m = src.step(a)
-                        self.coord.observe_step(slot, m)
-                        msgs[slot] = m
-                self.msgs = msgs
+                self._turn()
         finally:
             self._close_progress()
         self.save_checkpoint()
@@ -172,6 +209,11 @@ class Trainer:
             self._progress.stop()
             self._progress = None
 
+    def close(self) -> None:
+        """Stop the env worker processes, if any."""
+        if self.pool is not None:
+            self.pool.close()
+
     # -- checkpoints ------------------------------------------------------------------------
     def _request_checkpoint(self) -> None:
         self._checkpoint_due = True
@@ -181,8 +223,9 @@ class Trainer:
         pending steps ``msgs`` are exactly the ones the learner expects next."""
         self.store.save(self.exp.store_dir)
         world = None
-        # EzPickle envs (Box2D) pickle as a fresh env, not as the running one: no world for them.
-        if not any(isinstance(env.unwrapped, EzPickle) for env in self.envs):
+        # EzPickle envs (Box2D) pickle as a fresh env, not as the running one: no world for them;
+        # nor for envs in worker processes.
+        if self.pool is None and not any(isinstance(env.unwrapped, EzPickle) for env in self.envs):
             try:
                 world = pickle.dumps((self.envs, self.lives, self.sources, self.coord, self.msgs))
             except Exception:  # noqa: BLE001 - envs with C handles (PyBullet) cannot be pickled
@@ -239,9 +282,12 @@ def train(cfg: Config, resume: bool = False, log=print) -> dict:
     if not algorithm(cfg.algo).online:
         return train_bc(cfg, log=log)
     trainer = Trainer(cfg, log=log)
-    if resume:
-        trainer.load_checkpoint()
-    return trainer.run()
+    try:
+        if resume:
+            trainer.load_checkpoint()
+        return trainer.run()
+    finally:
+        trainer.close()
 
 
 def main(argv: list[str] | None = None) -> int:

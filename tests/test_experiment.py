@@ -4,10 +4,12 @@ same config, and both honour the same keys (``replay.add_successes: false`` keep
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from ppod_ros.algo.replay import ReplayStore
@@ -211,3 +213,36 @@ def test_the_source_choice_continues_after_a_restart(tmp_path):
     fresh = exp.coordinator(exp.store(), 2)  # without the saved state it starts over
     assert [fresh.scheduler.choose(k % 2)[0] for k in range(20)] == first
     assert "dr" in expected and "live" in expected
+
+
+def test_allocator_tuning_applies_on_glibc():
+    import platform
+
+    from ppod_ros.experiment import tune_allocator
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("allocator tuning is for glibc")
+    assert tune_allocator() is True
+
+
+def test_cli_sets_the_omp_spin_default_and_keeps_a_users_value(monkeypatch):
+    from ppod_ros.tools import cli
+
+    monkeypatch.delenv("GOMP_SPINCOUNT", raising=False)
+    assert cli.main(["--help"]) == 0
+    assert os.environ["GOMP_SPINCOUNT"] == "1000"
+    monkeypatch.setenv("GOMP_SPINCOUNT", "50")
+    assert cli.main(["--help"]) == 0
+    assert os.environ["GOMP_SPINCOUNT"] == "50"
+
+
+def test_update_threads_auto_is_every_core_for_camera_tasks_and_the_acting_count_for_vectors():
+    import gymnasium as gym
+
+    from ppod_ros.experiment import update_threads
+
+    img = gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
+    vec = gym.spaces.Box(-1, 1, (8,))
+    assert update_threads(load_config(None), img) == os.cpu_count()
+    assert update_threads(load_config(None), vec) is None
+    assert update_threads(load_config(None, ["torch_update_threads=3"]), vec) == 3

@@ -198,3 +198,39 @@ def test_a_restarted_learner_joins_running_episodes_instead_of_stalling_them():
     assert learner.act({0: jump}) == {} and learner.rejected["step"] == 1
     learner.drop_in_flight()  # a restart: the next step joins again
     assert 0 in learner.act({0: jump}) and learner.adopted == 2
+
+
+def test_frame_stack_of_images_is_the_concatenation_of_the_frames():
+    from ppod_ros.algo.learner import FrameStacker
+
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (6, 5, 3), dtype=np.uint8) for _ in range(6)]
+    st = FrameStacker(4)
+    got = [st.reset(frames[0])] + [st.push(f) for f in frames[1:]]
+    for t, g in enumerate(got):
+        window = [frames[max(0, t - 3 + j)] for j in range(4)]  # the first frame repeats at a start
+        assert g.dtype == np.uint8 and np.array_equal(g, np.concatenate(window, axis=-1))
+    vec = FrameStacker(2)
+    vec.reset(np.arange(3.0))
+    assert np.array_equal(vec.push(np.arange(3.0) + 10), [0, 1, 2, 10, 11, 12])
+
+
+def test_the_update_runs_with_its_own_torch_thread_count_and_acting_keeps_its_own():
+    cfg = corridor_cfg(**{"ppo.num_steps": 4})
+    env = gym.make(cfg.env_id)
+    learner = make_learner(cfg, env, 1)
+    learner.update_threads = 2
+    seen = []
+    real_update = learner.ppo.update
+    learner.ppo.update = lambda storage: seen.append(torch.get_num_threads()) or real_update(storage)
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        slot = LiveSlot(env, seed=0)
+        msg = slot.start()
+        while learner.updates == 0:
+            out = learner.act({0: msg})
+            msg = slot.start() if slot.done else slot.step(out[0])
+        assert seen == [2] and torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)

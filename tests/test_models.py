@@ -7,7 +7,7 @@ import pytest
 import torch
 from gymnasium.spaces import Box, Discrete
 
-from ppod_ros.algo.models import CnnGruActorCritic, MlpActorCritic, build_model
+from ppod_ros.algo.models import CnnGruActorCritic, MlpActorCritic, _MaskedGRU, build_model, masked_gru
 from ppod_ros.core.config import ModelConfig
 
 SMALL_IMG = (40, 40, 6)  # small but valid for the Nature CNN: keeps the tests fast
@@ -183,3 +183,72 @@ def test_value_matches_act():
     s = torch.tensor([1.0, 0.0, 0.0])
     _, _, v, _ = m.act(obs, h, s)
     assert torch.equal(m.value(obs, h, s), v)
+
+
+# ---------------------------------------------------------------------------- the GRU with its own backward
+def _gru_reference(gru, x, h0, masks):
+    """``nn.GRU`` one step at a time, the state multiplied by the mask before each step."""
+    h, outs = h0.unsqueeze(0), []
+    for t in range(x.shape[0]):
+        o, h = gru(x[t : t + 1], h * masks[t].view(1, -1, 1))
+        outs.append(o)
+    return torch.cat(outs), h.squeeze(0)
+
+
+def test_masked_gru_equals_nn_gru_step_by_step_values_and_gradients():
+    gru = torch.nn.GRU(7, 5).double()
+    T, N = 11, 3
+    x = torch.randn(T, N, 7, dtype=torch.float64, requires_grad=True)
+    h0 = torch.randn(N, 5, dtype=torch.float64, requires_grad=True)
+    masks = (torch.rand(T, N) > 0.3).double()
+    masks[0, 0], masks[5, 1] = 0.0, 0.0  # resets at the first step and in the middle
+    w = torch.randn(T, N, 5, dtype=torch.float64)
+    ref_out, ref_h = _gru_reference(gru, x, h0, masks)
+    out, h = masked_gru(gru, x, h0, masks)
+    assert torch.allclose(out, ref_out, atol=1e-12) and torch.allclose(h, ref_h, atol=1e-12)
+    inputs = [x, h0, *gru.parameters()]
+    ref_g = torch.autograd.grad((ref_out * w).sum() + ref_h.sum(), inputs)
+    got_g = torch.autograd.grad((out * w).sum() + h.sum(), inputs)
+    for a, b in zip(ref_g, got_g):
+        assert torch.allclose(a, b, atol=1e-10)
+    # and the hand-written backward against finite differences
+    weights = tuple(p.detach().clone().requires_grad_(True) for p in gru.parameters())
+
+    def f(x, h0, w_ih, w_hh, b_ih, b_hh):
+        return _MaskedGRU.apply(x, h0, masks, w_ih, w_hh, b_ih, b_hh)
+
+    assert torch.autograd.gradcheck(f, (x, h0, *weights))
+
+
+def test_masked_gru_float32_matches_nn_gru_to_round_off():
+    gru = torch.nn.GRU(16, 8)
+    x, h0 = torch.randn(40, 2, 16), torch.randn(2, 8)
+    masks = torch.ones(40, 2)
+    masks[17, 0] = 0.0
+    ref_out, _ = _gru_reference(gru, x, h0, masks)
+    out, _ = masked_gru(gru, x, h0, masks)
+    assert (out - ref_out).abs().max() < 1e-5
+
+
+def test_cnn_in_chunks_gives_the_same_features_as_one_pass():
+    m = build_model(SMALL_IMG, np.uint8, Discrete(9), SMALL_CFG)
+    obs = torch.randint(0, 256, (37, *SMALL_IMG), dtype=torch.uint8)
+    whole = m._encode(obs)
+    m.encode_chunk_bytes = 4 * int(np.prod(SMALL_IMG)) * 5  # five frames per call: 8 calls
+    chunked = m._encode(obs)
+    assert chunked.shape == whole.shape and torch.allclose(chunked, whole, atol=1e-6)
+
+
+def test_evaluate_with_the_fast_gru_equals_evaluate_with_nn_gru():
+    m = build_model(SMALL_IMG, np.uint8, Discrete(9), SMALL_CFG)
+    rng = np.random.default_rng(3)
+    obs, h0, starts, acts, _, _ = _rollout_with_resets(m, T=30, N=3, rng=rng, mid_episode_start=True)
+    fast = m.evaluate(obs, h0, starts, acts)
+    m.fast_gru = False
+    slow = m.evaluate(obs, h0, starts, acts)
+    for k in ("logp", "value", "entropy"):
+        assert torch.allclose(fast[k], slow[k], atol=1e-6)
+    g_fast = torch.autograd.grad(fast["value"].sum() + fast["logp"].sum(), list(m.gru.parameters()))
+    g_slow = torch.autograd.grad(slow["value"].sum() + slow["logp"].sum(), list(m.gru.parameters()))
+    for a, b in zip(g_fast, g_slow):
+        assert torch.allclose(a, b, atol=1e-5, rtol=1e-4)

@@ -59,7 +59,17 @@ class FrameStacker:
         return self.get()
 
     def get(self) -> np.ndarray:
-        return np.concatenate(list(self.frames), axis=-1) if self.k > 1 else self.frames[-1]
+        if self.k == 1:
+            return self.frames[-1]
+        frames = list(self.frames)
+        f0 = frames[0]
+        if f0.ndim < 2 or not all(f.flags.c_contiguous and f.shape == f0.shape for f in frames):
+            return np.concatenate(frames, axis=-1)
+        # Images: each pixel's channels as one opaque item, so the interleave copies a pixel at a
+        # time rather than a byte at a time (1.7x faster for 84x84x3 frames); the same bytes.
+        c = f0.shape[-1]
+        pixels = [f.reshape(-1).view(f"V{c * f0.dtype.itemsize}") for f in frames]
+        return np.stack(pixels, axis=-1).view(f0.dtype).reshape(*f0.shape[:-1], c * self.k)
 
 
 def stacked_space(obs_space: gym.spaces.Box, k: int) -> tuple[tuple[int, ...], np.dtype]:
@@ -88,6 +98,7 @@ class Learner:
         bc_on_replays: bool = False,
         reward_transform=None,
         logger=None,
+        update_threads: int | None = None,
     ):
         self.num_slots = num_slots
         self.action_space = action_space
@@ -121,6 +132,7 @@ class Learner:
         self._fps_mark = (time.perf_counter(), 0)
         self.fps = 0.0
         self.reward_transform = reward_transform
+        self.update_threads = update_threads  # torch threads for the update (None: as for acting)
         self.on_update: Callable[[Learner], None] | None = None
 
     # ------------------------------------------------------------------------------------------
@@ -262,12 +274,23 @@ class Learner:
             value=float(value),
         )
 
-    def _update_and_release(self) -> dict[int, ActionMsg]:
+    def _update(self) -> None:
         if self.reward_transform is not None:
             self.reward_transform(self.storage)
         self.storage.compute_returns(self.last_values, self.gamma, self.lam)
         self.last_update_stats = self.ppo.update(self.storage)
         self.storage.reset()
+
+    def _update_and_release(self) -> dict[int, ActionMsg]:
+        acting = torch.get_num_threads()
+        if self.update_threads and self.update_threads != acting:
+            torch.set_num_threads(self.update_threads)
+            try:
+                self._update()
+            finally:
+                torch.set_num_threads(acting)
+        else:
+            self._update()
         self.updates += 1
         now = time.perf_counter()
         t_prev, f_prev = self._fps_mark

@@ -24,10 +24,10 @@ Recurrence and episode starts
 
     :meth:`ActorCritic.act` does one step for ``N`` envs; :meth:`ActorCritic.evaluate` re-runs the
     same recurrence over a ``(T, N)`` sequence from the stored ``hidden0`` with the same masks
-    (the CNN runs once over all ``T*N`` frames, the GRU runs over the runs of steps between
-    episode starts, which is the step-by-step recurrence in fewer calls). With unchanged weights it
-    reproduces the log-probs and values that :meth:`act` produced during the rollout (to float
-    round-off, about 1e-7; tested).
+    (the CNN runs once over all ``T*N`` frames, in chunks; the GRU is :func:`masked_gru`, the
+    ``nn.GRU`` step with the masks applied before each step and a hand-written backward pass).
+    With unchanged weights it reproduces the log-probs and values that :meth:`act` produced during
+    the rollout (to float round-off, about 1e-7; tested).
 
 Distributions
     * discrete ``Discrete(n)``: ``Categorical(logits)``; the action travels as its index in a
@@ -262,6 +262,99 @@ class MlpActorCritic(ActorCritic):
         return self.policy_net(x), self.value_net(x)
 
 
+class _MaskedGRU(torch.autograd.Function):
+    """A one-layer GRU over a ``(T, N)`` sequence, its state reset by ``masks`` (0 at an episode's
+    first step), with the backward pass written out.
+
+    The same equations and gate layout as ``torch.nn.GRU`` (``r, z, n`` stacked in its weights)::
+
+        h'  = h_{t-1} * m_t
+        r   = sigmoid(W_ir x + b_ir + W_hr h' + b_hr)
+        z   = sigmoid(W_iz x + b_iz + W_hz h' + b_hz)
+        n   = tanh(W_in x + b_in + r * (W_hn h' + b_hn))
+        h_t = (1 - z) * n + z * h'
+
+    Why: an update's minibatch is a few envs' long sequences (2-3 envs x 1,000 steps), and
+    ``nn.GRU``'s backward on the CPU costs about 0.5 ms per step at that width whatever the
+    batch: most of it the per-step overhead of the cell's autograd graph, which made the GRU a
+    third of a one_box_easy_mini update. Here the input projections of all steps are one matrix
+    product, the backward loop does a handful of tensor ops per step, and the weight gradients
+    are one matrix product each at the end. It matches ``nn.GRU`` to float round-off (tested)."""
+
+    @staticmethod
+    def forward(ctx, x, h0, masks, w_ih, w_hh, b_ih, b_hh):
+        T, N = x.shape[:2]
+        H = h0.shape[-1]
+        gi = torch.addmm(b_ih, x.reshape(T * N, -1), w_ih.t()).view(T, N, 3 * H).numpy()
+        m = masks.unsqueeze(-1).numpy()
+        w_hh_t, b_hh_ = np.ascontiguousarray(w_hh.detach().t().numpy()), b_hh.detach().numpy()
+        # numpy for the loop: a tensor op costs ~10 us of dispatch here, a numpy op on (N, H) ~1 us
+        saved = np.empty((5, T, N, H), dtype=gi.dtype)  # h', r, z, n, W_hn h' + b_hn
+        hm_all, r_all, z_all, n_all, hn_all = saved
+        out = np.empty((T, N, H), dtype=gi.dtype)
+        h = h0.detach().numpy()
+        for t in range(T):
+            hm = np.multiply(h, m[t], out=hm_all[t])
+            gh = hm @ w_hh_t
+            gh += b_hh_
+            rz = gi[t, :, : 2 * H] + gh[:, : 2 * H]
+            np.negative(rz, out=rz)
+            np.exp(rz, out=rz)
+            rz += 1.0
+            np.reciprocal(rz, out=rz)  # sigmoid
+            r, z = rz[:, :H], rz[:, H:]
+            r_all[t], z_all[t], hn_all[t] = r, z, gh[:, 2 * H :]
+            n = np.multiply(r, gh[:, 2 * H :], out=n_all[t])
+            n += gi[t, :, 2 * H :]
+            np.tanh(n, out=n)
+            h = np.subtract(hm, n, out=out[t])
+            h *= z
+            h += n
+        out_t, saved_t = torch.from_numpy(out), torch.from_numpy(saved)
+        ctx.save_for_backward(x, masks, w_ih, w_hh, saved_t)
+        return out_t, out_t[-1].clone()
+
+    @staticmethod
+    def backward(ctx, d_out, d_last):
+        x, masks, w_ih, w_hh, saved_t = ctx.saved_tensors
+        T, N = x.shape[:2]
+        H = w_hh.shape[1]
+        saved = saved_t.numpy()
+        hm_all, r_all, z_all, n_all, hn_all = saved
+        m = masks.unsqueeze(-1).numpy()
+        whh = w_hh.detach().numpy()
+        d_gi = np.empty((T, N, 3 * H), dtype=saved.dtype)
+        d_gh = np.empty((T, N, 3 * H), dtype=saved.dtype)
+        d_o = None if d_out is None else d_out.numpy()
+        dh = np.zeros((N, H), dtype=saved.dtype) if d_last is None else d_last.numpy().copy()
+        for t in range(T - 1, -1, -1):
+            if d_o is not None:
+                dh = dh + d_o[t]
+            hm, r, z, n = hm_all[t], r_all[t], z_all[t], n_all[t]
+            d_an = dh * (1.0 - z) * (1.0 - n * n)  # through n = tanh(a_n)
+            d_ar = d_an * hn_all[t] * r * (1.0 - r)
+            d_az = dh * (hm - n) * z * (1.0 - z)
+            gi_t, gh_t = d_gi[t], d_gh[t]
+            gi_t[:, :H], gi_t[:, H : 2 * H], gi_t[:, 2 * H :] = d_ar, d_az, d_an
+            gh_t[:, : 2 * H] = gi_t[:, : 2 * H]
+            np.multiply(d_an, r, out=gh_t[:, 2 * H :])
+            dh = (dh * z + gh_t @ whh) * m[t]
+        gi2 = torch.from_numpy(d_gi).view(T * N, 3 * H)
+        gh2 = torch.from_numpy(d_gh).view(T * N, 3 * H)
+        d_x = (gi2 @ w_ih).view_as(x) if ctx.needs_input_grad[0] else None
+        d_w_ih = gi2.t() @ x.reshape(T * N, -1)
+        d_w_hh = gh2.t() @ saved_t[0].reshape(T * N, H)
+        return d_x, torch.from_numpy(dh), None, d_w_ih, d_w_hh, gi2.sum(0), gh2.sum(0)
+
+
+def masked_gru(gru: nn.GRU, x: torch.Tensor, h0: torch.Tensor, masks: torch.Tensor):
+    """``(out (T, N, H), h_T (N, H))`` of a one-layer ``nn.GRU``'s weights over ``x (T, N, I)`` from
+    ``h0 (N, H)``, the state multiplied by ``masks (T, N)`` before each step (see :class:`_MaskedGRU`)."""
+    return _MaskedGRU.apply(
+        x, h0, masks.to(x.dtype), gru.weight_ih_l0, gru.weight_hh_l0, gru.bias_ih_l0, gru.bias_hh_l0
+    )
+
+
 class CnnGruActorCritic(ActorCritic):
     """Nature CNN over channel-last uint8 frames, a GRU, linear policy and value heads."""
 
@@ -299,12 +392,33 @@ class CnnGruActorCritic(ActorCritic):
         self.policy_head = _init_layer(nn.Linear(self._hidden, self.n_outputs), 0.01)
         self.value_head = _init_layer(nn.Linear(self._hidden, 1), 1.0)
 
+    #: bytes of float frames per CNN call. An update's minibatch is thousands of frames (2,300
+    #: stacked 84x84 frames are 800 MB as floats); in chunks, every tensor of the pass stays below
+    #: glibc's largest mmap threshold (32 MB), so the allocator reuses its memory instead of
+    #: mapping, faulting in and zeroing fresh pages for every call (see ``tune_allocator``). The
+    #: conv results are the same frame by frame, in chunks or not.
+    encode_chunk_bytes: int = 16 << 20
+    #: evaluate sequences with :func:`masked_gru` (its own backward pass; 1.6x faster for an
+    #: update's minibatch, see bench/update_speed.py) rather than ``nn.GRU``; the same numbers to
+    #: float round-off
+    fast_gru: bool = True
+
     @property
     def hidden_size(self) -> int:
         return self._hidden
 
+    def _prep_obs(self, obs) -> torch.Tensor:
+        return to_tensor(obs)  # uint8 frames stay uint8 until _encode, one chunk at a time
+
     def _encode(self, x: torch.Tensor) -> torch.Tensor:
-        """``(B, H, W, C)`` float in [0, 1] -> ``(B, feat)``."""
+        """``(B, H, W, C)`` frames (uint8, or float in [0, 1]) -> ``(B, feat)``."""
+        n = max(1, self.encode_chunk_bytes // (4 * math.prod(x.shape[1:])))
+        if x.shape[0] <= n:
+            return self._encode_frames(x)
+        return torch.cat([self._encode_frames(c) for c in x.split(n)])
+
+    def _encode_frames(self, x: torch.Tensor) -> torch.Tensor:
+        x = x.float().div_(255.0) if x.dtype == torch.uint8 else x.float()
         return self.fc(self.cnn(x.permute(0, 3, 1, 2)))
 
     def _features_step(self, obs, hidden, starts):
@@ -318,16 +432,19 @@ class CnnGruActorCritic(ActorCritic):
         T, N = obs.shape[:2]
         x = self._encode(obs.reshape(T * N, *obs.shape[2:])).reshape(T, N, -1)
         masks = 1.0 - starts  # (T, N)
-        # Split the sequence where any env starts an episode: inside a run the masks are all one,
-        # so one GRU call over the run equals the step-by-step recurrence.
+        if self.fast_gru:
+            out, _ = masked_gru(self.gru, x, hidden0, masks)  # the step-by-step recurrence, resets included
+            return out.reshape(T * N, -1), out.reshape(T * N, -1)
+        # nn.GRU itself, split where any env starts an episode: inside a run the masks are all one,
+        # so one call over the run equals the step-by-step recurrence.
         cut = (masks[1:] == 0.0).any(dim=-1).nonzero().squeeze(-1).add(1).tolist()
         bounds = [0] + cut + [T]
         h = hidden0.unsqueeze(0)
         outs = []
         for a, b in zip(bounds[:-1], bounds[1:]):
             h = h * masks[a].view(1, -1, 1)
-            out, h = self.gru(x[a:b], h)
-            outs.append(out)
+            o, h = self.gru(x[a:b], h)
+            outs.append(o)
         out = torch.cat(outs, 0).reshape(T * N, -1)
         return out, out
 

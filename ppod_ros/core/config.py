@@ -235,6 +235,10 @@ class Config:
     """folder of demonstration bags loaded into D_R"""
     torch_threads: int = 0
     """torch intra-op threads; 0: auto (1 for vector observations or a small machine)"""
+    torch_update_threads: int = 0
+    """torch intra-op threads during the PPO update; 0: auto (every core for camera tasks: the envs wait for it)"""
+    env_processes: int = 0
+    """ppod train: worker processes stepping the live envs (0: its own process); for the stack see ros.sim_processes"""
     ppo: PPOConfig = field(default_factory=PPOConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
     replay: ReplayConfig = field(default_factory=ReplayConfig)

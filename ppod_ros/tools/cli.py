@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 # subcommand -> (module:function, one-line help). Imports are lazy so `ppod --help` is instant.
@@ -23,7 +24,17 @@ def _usage() -> str:
     return f"usage: ppod <command> [args...]\n\ncommands:\n{rows}\n\n`ppod <command> --help` for details."
 
 
+# libgomp's idle threads spin 300,000 times before they sleep. In a training loop that also steps
+# envs and runs numpy between torch calls, the spinning thread takes a core from them (an update of
+# one_box_easy: 45.7 s with the default, 43.5 s with 1,000; docs/arenas.md, "Training throughput").
+# Set here, before anything loads torch; children (the launcher's nodes) inherit it; a user's own
+# value wins.
+OMP_DEFAULTS = {"GOMP_SPINCOUNT": "1000"}
+
+
 def main(argv: list[str] | None = None) -> int:
+    for key, value in OMP_DEFAULTS.items():
+        os.environ.setdefault(key, value)
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
