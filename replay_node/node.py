@@ -11,6 +11,8 @@ The store is saved to ``run_dir/replay`` in the background from a snapshot, and 
 
 from __future__ import annotations
 
+import json
+import math
 import sys
 import time
 
@@ -150,6 +152,9 @@ class ReplayNode(Node):
         for k, c in enumerate(self.coord.source_counts):
             d.update({f"slot{k}/{kind}": c.get(kind, 0) for kind in ("live", "dr", "dv")})
         d.update(self.session.stats())
+        # D_V's priorities p_i as a JSON list (`ppod view` plots them; not a float, so float readers skip it)
+        pr = map(float, self.store.dv_priorities())
+        d["dv_priorities"] = json.dumps([round(p, 6) if math.isfinite(p) else None for p in pr])
         d.update({f"dropped/{k}": v for k, v in self.reject.counts.items()})
         d["dropped/unpaired"] = self.inputs.pairer.dropped
         return d

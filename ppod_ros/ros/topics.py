@@ -146,7 +146,7 @@ TOPICS: dict[str, TopicSpec] = {
             "sensor_msgs/msg/Image",
             "training",
             ("sim_node", "replay_node"),
-            ("learner_node", "replay_node", "`ppod demos record`"),
+            ("learner_node", "replay_node", "`ppod demos record`", "`ppod view` (best effort, throttled)"),
             "observation s_t of camera tasks",
             "`rgb8`, H x W x 3, `header.stamp.sec` = episode uid, `header.stamp.nanosec` = t, "
             "`header.frame_id` = `camera`",
@@ -157,7 +157,7 @@ TOPICS: dict[str, TopicSpec] = {
             "std_msgs/msg/Float64MultiArray",
             "training",
             ("sim_node", "replay_node"),
-            ("learner_node", "replay_node", "`ppod demos record`"),
+            ("learner_node", "replay_node", "`ppod demos record`", "`ppod view` (best effort, throttled)"),
             "observation s_t of vector-state tasks",
             "`data` = [episode_uid, t, obs_0, ..., obs_{D-1}], empty layout",
         ),
@@ -187,7 +187,7 @@ TOPICS: dict[str, TopicSpec] = {
             "cmd_vel",
             "geometry_msgs/msg/Twist",
             "teleop",
-            ("`ppod demos record`", "any tele-operator"),
+            ("`ppod demos record`", "`ppod view`", "any tele-operator"),
             ("sim_node",),
             "tele-op velocity command (sim_node mode `realtime`)",
             "`linear.x` forward/backward, `angular.z` left (+) / right (-), "
@@ -199,7 +199,7 @@ TOPICS: dict[str, TopicSpec] = {
             "sensor_msgs/msg/Image",
             "preview",
             ("sim_node",),
-            ("viewers",),
+            ("`ppod view`", "viewers"),
             "throttled camera preview for humans (sim_node `preview_hz` > 0)",
             "`rgb8`, same stamp convention as `camera/image_raw`",
         ),
@@ -209,8 +209,9 @@ TOPICS: dict[str, TopicSpec] = {
             "diagnostic_msgs/msg/DiagnosticArray",
             "diagnostics",
             ("learner_node", "replay_node", "sim_node"),
-            ("monitors",),
-            "training statistics (rho, phi, sizes of D_R and D_V, success rate, fps, losses, per-slot sources)",
+            ("learner_node", "`ppod view`", "monitors"),
+            "training statistics (rho, phi, sizes of D_R and D_V, D_V priorities, success rate, fps, losses, "
+            "per-slot source, episode and t)",
             "one `DiagnosticStatus` per node (`name` = `ppod/<node>`), values as key/value strings",
         ),
     )

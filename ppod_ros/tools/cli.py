@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "node": ("ppod_ros.tools.topic_tools:node_main", "list running nodes, like `ros2 node list`"),
     "demos": ("ppod_ros.tools.demos:main", "make, inspect and check demonstration bags"),
     "arena": ("ppod_ros.envs.arena_tools:main", "render arena overviews, demo strips, trajectories"),
+    "view": ("ppod_ros.tools.view.app:main", "watch and drive a running stack in a browser"),
 }
 
 

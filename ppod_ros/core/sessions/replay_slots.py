@@ -221,6 +221,7 @@ class _Slot:
     state: str = "idle"
     uid: int | None = None  # the episode running (None while the reset answer is on its way)
     replay: ReplayServer | None = None  # while state == 'replay'
+    source: str = ""  # the running episode's source, 'live' | 'dr' | 'dv' (for /diagnostics; '' before the first)
     last_step: tuple[int, int] | None = None  # last new step key observed / served
     last_step_done: bool = False
     last_action: tuple[int, int] | None = None  # last answer consumed
@@ -313,8 +314,15 @@ class ReplaySession:
         return self._learner_seen
 
     def stats(self) -> dict[str, int | str]:
-        """``slot<k>/state`` per slot and the session's counters (``session/<name>``), for /diagnostics."""
-        d: dict[str, int | str] = {f"slot{s.index}/state": s.state for s in self._slots}
+        """Per slot ``slot<k>/state``, ``slot<k>/source`` (``live`` / ``dr`` / ``dv``), ``slot<k>/episode``
+        (the uid, ``''`` while unknown) and ``slot<k>/t`` (the last step observed or served, -1 before
+        one), then the session's counters (``session/<name>``), for /diagnostics (``ppod view``'s badges)."""
+        d: dict[str, int | str] = {}
+        for s in self._slots:
+            d[f"slot{s.index}/state"] = s.state
+            d[f"slot{s.index}/source"] = s.source
+            d[f"slot{s.index}/episode"] = "" if s.uid is None else s.uid
+            d[f"slot{s.index}/t"] = -1 if s.last_step is None else s.last_step[1]
         d.update({f"session/{k}": int(v) for k, v in sorted(self.counts.items())})
         return d
 
@@ -484,6 +492,7 @@ class ReplaySession:
     # -- transitions -------------------------------------------------------------------------
     def _begin(self, s: _Slot, now: float) -> None:
         d = self.coord.next_source(s.index)
+        s.source = d.kind
         s.last_step = s.last_action = None
         s.last_step_done = False
         s.stash_steps, s.stash_actions = [], {}

@@ -1,0 +1,165 @@
+"""The web side of ``ppod view``: an aiohttp server in its own thread, one page and one WebSocket.
+
+``GET /`` is the page, ``/static/...`` its assets (all in the package: the page works offline),
+``/ws`` the WebSocket. Per open page the server sends, from :class:`ViewModel` snapshots:
+
+* a JSON ``state`` message every ``state_period`` s (badges, schedule, new curve points since the
+  page's cursor, tiles' metadata, tele-op and capture state, the node and topic panel);
+* each slot's newest camera frame as a binary message, at most once per new frame and every
+  ``frame_period`` s: a 15-byte header ``<B H I i I`` (kind 1, slot, frame seq, episode uid, t),
+  then the JPEG. A slow page simply gets fewer frames: each send is awaited before the next.
+
+The page sends JSON commands (:meth:`ViewModel.command`). A closed tab releases its tele-op slots
+(one stop on ``cmd_vel``); malformed, oversized or unknown input is answered with an error (at most
+``MAX_ANSWERS`` waiting per page, the rest dropped) and never reaches ROS.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import json
+import struct
+import threading
+import time
+from pathlib import Path
+
+from aiohttp import WSMsgType, web
+
+from ppod_ros.tools.view.model import ViewModel
+
+STATIC_DIR = Path(__file__).resolve().parent / "static"
+FRAME_HEADER = struct.Struct("<BHIiI")  # kind, slot, seq, episode uid, t
+FRAME_KIND = 1
+MAX_MESSAGE = 16 * 1024  # bytes of one command from the page
+MAX_ANSWERS = 16  # error/ok answers waiting per page; more are dropped (a flood of bad input)
+
+
+class WebServer:
+    """Serves the page for ``model`` on ``host:port`` (0: a free port; :attr:`port` is the one bound)."""
+
+    def __init__(
+        self,
+        model: ViewModel,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        *,
+        state_period: float = 0.5,
+        frame_period: float = 1.0 / 15.0,
+    ):
+        self.model, self.host, self.port = model, host, int(port)
+        self.state_period, self.frame_period = float(state_period), float(frame_period)
+        self.clients: set[int] = set()
+        self.frames_sent = 0
+        self._ids = itertools.count(1)
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._started = threading.Event()
+        self._stop: asyncio.Event | None = None
+        self._error: BaseException | None = None
+
+    # -- lifecycle --------------------------------------------------------------------------------
+    def start(self, timeout: float = 10.0) -> None:
+        """Bind and serve in a daemon thread; raises what binding raised (e.g. the port is taken)."""
+        self._thread = threading.Thread(target=self._run, name="ppod-view-web", daemon=True)
+        self._thread.start()
+        if not self._started.wait(timeout):
+            raise RuntimeError("the web server did not start")
+        if self._error is not None:
+            raise self._error
+
+    def stop(self, timeout: float = 5.0) -> None:
+        if self._loop is not None and self._stop is not None:
+            try:
+                self._loop.call_soon_threadsafe(self._stop.set)
+            except RuntimeError:
+                pass  # the loop is already closed (binding failed)
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    def _run(self) -> None:
+        self._loop = asyncio.new_event_loop()
+        try:
+            self._loop.run_until_complete(self._serve())
+        except BaseException as exc:  # noqa: BLE001 - handed to start()'s caller
+            self._error = exc
+            self._started.set()
+        finally:
+            self._loop.close()
+
+    async def _serve(self) -> None:
+        self._stop = asyncio.Event()
+        app = web.Application(client_max_size=MAX_MESSAGE)
+        app.router.add_get("/", self._index)
+        app.router.add_get("/ws", self._ws)
+        app.router.add_static("/static/", STATIC_DIR, follow_symlinks=False)
+        runner = web.AppRunner(app, handle_signals=False, access_log=None)
+        await runner.setup()
+        site = web.TCPSite(runner, self.host, self.port)
+        await site.start()
+        self.port = int(runner.addresses[0][1])  # the port bound (``port`` 0: a free one)
+        self._started.set()
+        try:
+            await self._stop.wait()
+        finally:
+            await runner.cleanup()
+
+    # -- handlers -----------------------------------------------------------------------------------
+    async def _index(self, request: web.Request) -> web.StreamResponse:
+        return web.FileResponse(STATIC_DIR / "index.html", headers={"Cache-Control": "no-store"})
+
+    async def _ws(self, request: web.Request) -> web.StreamResponse:
+        ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=MAX_MESSAGE)
+        await ws.prepare(request)
+        client = next(self._ids)
+        self.clients.add(client)
+        answers: asyncio.Queue = asyncio.Queue(maxsize=MAX_ANSWERS)
+        sender = asyncio.create_task(self._send_loop(ws, client, answers))
+        try:
+            async for m in ws:
+                if m.type == WSMsgType.TEXT:
+                    try:
+                        cmd = json.loads(m.data)
+                    except ValueError:
+                        cmd = None
+                    answer = self.model.command(client, cmd, time.monotonic())
+                elif m.type == WSMsgType.BINARY:
+                    answer = {"type": "error", "text": "commands are JSON text"}
+                else:
+                    continue
+                if answer is not None and not answers.full():
+                    answers.put_nowait(answer)
+                await asyncio.sleep(0)  # a flood of commands still lets the sender run
+        finally:
+            sender.cancel()
+            self.clients.discard(client)
+            self.model.command(client, {"type": "release"}, time.monotonic())
+        return ws
+
+    async def _send_loop(self, ws: web.WebSocketResponse, client: int, answers: asyncio.Queue) -> None:
+        model = self.model
+        cursor, sent_seq, next_state = -1, {}, 0.0
+        try:
+            await ws.send_str(json.dumps({"type": "hello", "client": client, "info": model.info}))
+            while not ws.closed:
+                now = time.monotonic()
+                if now >= next_state:
+                    next_state = now + self.state_period
+                    msg, cursor = model.snapshot(now, cursor)
+                    await ws.send_str(json.dumps(msg))
+                frames = []
+                with model.lock:
+                    for slot, tile in model.tiles.tiles.items():
+                        if tile.kind == "image" and tile.seq != sent_seq.get(slot):
+                            f = model.tiles.jpeg(slot)
+                            if f is not None:
+                                frames.append((slot, f))
+                for slot, (seq, uid, t, jpeg) in frames:
+                    await ws.send_bytes(FRAME_HEADER.pack(FRAME_KIND, slot, seq, uid, max(t, 0)) + jpeg)
+                    sent_seq[slot] = seq
+                    self.frames_sent += 1
+                while not answers.empty():
+                    await ws.send_str(json.dumps(answers.get_nowait()))
+                await asyncio.sleep(self.frame_period)
+        except (ConnectionResetError, RuntimeError, asyncio.CancelledError):
+            return  # the page went away
