@@ -27,7 +27,7 @@ from gymnasium.utils import EzPickle
 from ppod_ros.algo.bc import demo_sequences, max_value_on
 from ppod_ros.algo.checkpoint import set_rng_state
 from ppod_ros.algo.learner import Learner
-from ppod_ros.algo.sources import LiveSlot, ReplaySlot
+from ppod_ros.algo.sources import LiveSlot, ReplaySlot, live_seeds
 from ppod_ros.core.config import (
     Config,
     ConfigError,
@@ -46,11 +46,12 @@ class Trainer:
         self.exp: Experiment = build(cfg, log=log)
         write_params_file(cfg, self.exp.run_dir / "config.yaml", "written by `ppod train`: this run's configuration")
         self.n = cfg.num_envs
+        seeds = live_seeds(cfg, range(self.n))  # the same seeds as sim_node's slots
         self.pool = None  # EnvWorkers when env_processes > 0: the live slots step in worker processes
         if cfg.env_processes > 0:
-            from ppod_ros.algo.env_workers import EnvWorkers, live_seeds
+            from ppod_ros.algo.env_workers import EnvWorkers
 
-            self.pool = EnvWorkers(cfg, live_seeds(cfg, range(self.n)), cfg.env_processes)
+            self.pool = EnvWorkers(cfg, seeds, cfg.env_processes)
             self.envs = []
         else:
             self.envs = [self.exp.env() for _ in range(self.n)]
@@ -60,11 +61,10 @@ class Trainer:
         self.learner.on_update = self._on_update
         # the demonstrations as the learner sees them, for the critic's max V on them in the history
         self._demo_seqs = demo_sequences(self.store.demos(), self.learner.k)
-        # Same seeding as sim_node: slot k gets seed * 1000 + k.
         if self.pool is not None:
             self.lives: list = [self.pool.slots[i] for i in range(self.n)]
         else:
-            self.lives = [LiveSlot(env, seed=cfg.seed * 1000 + i) for i, env in enumerate(self.envs)]
+            self.lives = [LiveSlot(env, seed=seeds[i]) for i, env in enumerate(self.envs)]
         self.sources: list = [None] * self.n
         self.msgs: dict = {}
         # A checkpoint is due after an update, but it is written at the top of the next loop turn:

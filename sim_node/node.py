@@ -19,7 +19,7 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 
-from ppod_ros.algo.sources import LiveSlot
+from ppod_ros.algo.sources import LiveSlot, live_seeds
 from ppod_ros.core.config import ConfigError
 from ppod_ros.core.protocol import StepMsg
 from ppod_ros.core.sessions.sim_slots import SimSession
@@ -47,8 +47,7 @@ class SimNode(Node):
             raise ConfigError(
                 f"ros.mode realtime maps cmd_vel to the 9 discrete arena actions; {cfg.env_id} has {exp.action_space}"
             )
-        # Same seeding as the in-process trainer: slot k gets seed * 1000 + k.
-        lives = {k: LiveSlot(exp.env(), seed=cfg.seed * 1000 + k) for k in range(first, first + num)}
+        lives = {k: LiveSlot(exp.env(), seed=s) for k, s in live_seeds(cfg, range(first, first + num)).items()}
         self.session = SimSession(
             lives,
             self,

@@ -154,6 +154,27 @@ def node_procs(ros_env, tmp_path):
         p.stop(timeout=5.0)
 
 
+def poll_until(predicate, timeout: float, what, procs=(), idle=lambda: time.sleep(0.2)):
+    """Call ``idle()`` until ``predicate()`` is truthy and return it; fail the test with ``what`` (a
+    string or a callable giving one) after ``timeout``, or at once if one of ``procs`` (NodeProc)
+    has exited, with the output of the processes that died."""
+    deadline = time.monotonic() + timeout
+    while True:
+        r = predicate()
+        if r:
+            return r
+        dead = [p for p in procs if not p.alive()]
+        if dead or time.monotonic() > deadline:
+            text = what() if callable(what) else what
+            if dead:
+                logs = "\n".join(
+                    f"--- {' '.join(p.cmd[1:3])} exited with {p.proc.poll()}:\n{p.output()[-3000:]}" for p in dead
+                )
+                raise AssertionError(f"a process died while waiting for {text}\n{logs}")
+            raise AssertionError(f"timed out after {timeout} s waiting for {text}")
+        idle()
+
+
 class RosHelper:
     """An rclpy node in the test process on the test's domain, with condition waits."""
 
@@ -176,23 +197,8 @@ class RosHelper:
             self.executor.spin_once(timeout_sec=max(0.0, min(0.05, end - time.monotonic())))
 
     def wait(self, predicate, timeout: float, what, procs=()):
-        """Spin until ``predicate()`` is truthy; fails the test with ``what`` (a string or a callable
-        giving one) after ``timeout``, or at once if one of ``procs`` (NodeProc) has exited."""
-        deadline = time.monotonic() + timeout
-        while True:
-            r = predicate()
-            if r:
-                return r
-            dead = [p for p in procs if not p.alive()]
-            if dead or time.monotonic() > deadline:
-                text = what() if callable(what) else what
-                if dead:
-                    logs = "\n".join(
-                        f"--- {' '.join(p.cmd[1:3])} exited with {p.proc.poll()}:\n{p.output()[-3000:]}" for p in dead
-                    )
-                    raise AssertionError(f"a process died while waiting for {text}\n{logs}")
-                raise AssertionError(f"timed out after {timeout} s waiting for {text}")
-            self.executor.spin_once(timeout_sec=0.05)
+        """Spin until ``predicate()`` is truthy (see :func:`poll_until`)."""
+        return poll_until(predicate, timeout, what, procs, idle=lambda: self.executor.spin_once(timeout_sec=0.05))
 
     def call(self, client, request, timeout: float = 10.0):
         assert client.wait_for_service(timeout_sec=timeout), f"service {client.srv_name} not available"

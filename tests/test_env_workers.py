@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from ppod_ros.algo.env_workers import EnvWorkerError, EnvWorkers, live_seeds
-from ppod_ros.algo.sources import LiveSlot, StepError
+from ppod_ros.algo.env_workers import EnvWorkerError, EnvWorkers
+from ppod_ros.algo.sources import LiveSlot, StepError, live_seeds
 from ppod_ros.core.config import load_config
 from ppod_ros.core.protocol import ActionMsg
 from ppod_ros.experiment import make_env

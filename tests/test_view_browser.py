@@ -18,7 +18,6 @@ import re
 import shutil
 import socket
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -34,6 +33,7 @@ if not (CHROMIUM and CHROMEDRIVER):
 webdriver = pytest.importorskip("selenium.webdriver", reason="the view extra: pip install -e '.[view]'")
 pytest.importorskip("aiohttp", reason="the view extra: pip install -e '.[view]'")
 
+from conftest import poll_until  # noqa: E402  (tests/ is on the path, as for virtual_stack)
 from selenium.webdriver.chrome.options import Options  # noqa: E402
 from selenium.webdriver.chrome.service import Service  # noqa: E402
 from selenium.webdriver.common.action_chains import ActionChains  # noqa: E402
@@ -67,21 +67,6 @@ def _view(node_procs, ros_domain, *args, port: int = 0):
     )
     out = p.wait_for_output("serving http://", 90)
     return p, re.search(r"serving (http://\S+/)", out).group(1)
-
-
-def _until(fn, timeout: float, what, procs=()):
-    """Poll ``fn`` until it is truthy; fail with ``what`` after ``timeout`` or when a process died."""
-    deadline = time.monotonic() + timeout
-    while True:
-        r = fn()
-        if r:
-            return r
-        dead = [p for p in procs if not p.alive()]
-        if dead or time.monotonic() > deadline:
-            logs = "\n".join(f"--- {' '.join(p.cmd[1:5])}:\n{p.output()[-3000:]}" for p in procs)
-            text = what() if callable(what) else what
-            raise AssertionError(f"{'a process died' if dead else f'timed out after {timeout} s'}: {text}\n{logs}")
-        time.sleep(0.2)
 
 
 def _conn(drv) -> str:
@@ -137,12 +122,12 @@ def test_page_watches_a_training_run(node_procs, ros_domain, tmp_path, browser):
     view, url = _view(node_procs, ros_domain, "--config", str(MINI), "--set", f"num_envs={slots}")
     procs = (launch, view)
     browser.get(url)
-    _until(lambda: _conn(browser) == "connected", 30, "the page to connect", procs)
+    poll_until(lambda: _conn(browser) == "connected", 30, "the page to connect", procs)
 
     # every slot's tile updates
-    _until(lambda: all(_frames(browser, k) >= 3 for k in range(slots)), 120, "frames in every tile", procs)
+    poll_until(lambda: all(_frames(browser, k) >= 3 for k in range(slots)), 120, "frames in every tile", procs)
     before = [_frames(browser, k) for k in range(slots)]
-    _until(
+    poll_until(
         lambda: all(_frames(browser, k) >= before[k] + 5 for k in range(slots)),
         30,
         lambda: f"the tiles to keep updating ({before} -> {[_frames(browser, k) for k in range(slots)]})",
@@ -162,13 +147,13 @@ def test_page_watches_a_training_run(node_procs, ros_domain, tmp_path, browser):
                 hit = True
         return hit
 
-    _until(replay_started, 120, lambda: f"a replay to start after a live episode, badges seen {seen}", procs)
+    poll_until(replay_started, 120, lambda: f"a replay to start after a live episode, badges seen {seen}", procs)
 
     # the curves get points, the node panel shows the stack
     for chart in ("chart-success", "chart-fps", "chart-schedule", "chart-loss"):
-        _until(lambda c=chart: _points(browser, c) > 0, 120, f"points in {chart}", procs)
+        poll_until(lambda c=chart: _points(browser, c) > 0, 120, f"points in {chart}", procs)
     stack = {"/sim_node", "/replay_node", "/learner_node"}
-    _until(lambda: stack <= set(browser.find_element(By.ID, "nodes").text.split()), 30, "the node list", procs)
+    poll_until(lambda: stack <= set(browser.find_element(By.ID, "nodes").text.split()), 30, "the node list", procs)
     assert "/env0/step" in browser.find_element(By.ID, "topics").text
     assert browser.find_element(By.ID, "schedule").text.startswith("rho / phi")
 
@@ -214,12 +199,12 @@ def test_teleop_and_capture_from_the_page(node_procs, ros_node, ros_domain, tmp_
         Twist, "/env0/cmd_vel", lambda m: twists.append((m.linear.x, m.angular.z)), qos("teleop")
     )
 
-    def spin_until(fn, timeout, what):
-        return _until(lambda: (ros_node.spin(0.05), fn())[1], timeout, what, procs)
+    def spinpoll_until(fn, timeout, what):
+        return poll_until(lambda: (ros_node.spin(0.05), fn())[1], timeout, what, procs)
 
     browser.get(url)
-    _until(lambda: _conn(browser) == "connected", 30, "the page to connect", procs)
-    tile = _until(
+    poll_until(lambda: _conn(browser) == "connected", 30, "the page to connect", procs)
+    tile = poll_until(
         lambda: (t := _tile(browser, 0)) is not None and "realtime" in (t.get_attribute("title") or "") and t,
         60,
         "env0 to show as a realtime slot",
@@ -231,11 +216,11 @@ def test_teleop_and_capture_from_the_page(node_procs, ros_node, ros_domain, tmp_
         ActionChains(browser).send_keys(key).perform()  # to the page, as a user types
 
     press("i")
-    spin_until(lambda: (1.0, 0.0) in twists, 20, lambda: f"a forward Twist on /env0/cmd_vel (got {twists[-5:]})")
+    spinpoll_until(lambda: (1.0, 0.0) in twists, 20, lambda: f"a forward Twist on /env0/cmd_vel (got {twists[-5:]})")
     press("j")
-    spin_until(lambda: twists[-1] == (0.0, 1.0), 20, lambda: f"a left turn (got {twists[-5:]})")
+    spinpoll_until(lambda: twists[-1] == (0.0, 1.0), 20, lambda: f"a left turn (got {twists[-5:]})")
     browser.find_element(By.CSS_SELECTOR, '#pad button[data-key="k"]').click()  # the on-screen stop
-    spin_until(lambda: twists[-1] == (0.0, 0.0), 20, lambda: f"a stop (got {twists[-5:]})")
+    spinpoll_until(lambda: twists[-1] == (0.0, 0.0), 20, lambda: f"a stop (got {twists[-5:]})")
 
     def cap_state() -> str:
         return browser.find_element(By.ID, "cap-state").get_attribute("data-state")
@@ -245,12 +230,12 @@ def test_teleop_and_capture_from_the_page(node_procs, ros_node, ros_domain, tmp_
     press("i")
     frames0 = _frames(browser, 0)
     browser.find_element(By.ID, "cap-start").click()
-    _until(lambda: cap_state() == "running", 30, "the capture to start", procs)
-    _until(lambda: cap_state() == "review", 90, lambda: browser.find_element(By.ID, "cap-log").text, procs)
+    poll_until(lambda: cap_state() == "running", 30, "the capture to start", procs)
+    poll_until(lambda: cap_state() == "review", 90, lambda: browser.find_element(By.ID, "cap-log").text, procs)
     assert _frames(browser, 0) > frames0, "the tile updates while the episode runs"
     assert not list(out.glob("*.mcap"))  # nothing kept before the user says so
     browser.find_element(By.ID, "cap-keep").click()
-    _until(lambda: (out / "demo_000.mcap").exists() and cap_state() == "idle", 30, "the kept bag", procs)
+    poll_until(lambda: (out / "demo_000.mcap").exists() and cap_state() == "idle", 30, "the kept bag", procs)
     ep = read_episode(out / "demo_000.mcap", expect_task="one_box_easy_mini")
     assert 0 < len(ep) <= 30 and (ep.truncated[-1] or ep.terminated[-1]) and ep.meta["source"] == "teleop"
     forward = twist_to_action(1.0, 0.0)
@@ -258,21 +243,21 @@ def test_teleop_and_capture_from_the_page(node_procs, ros_node, ros_domain, tmp_
 
     # a second one, discarded: nothing new in the folder, nothing left in review
     browser.find_element(By.ID, "cap-start").click()
-    _until(lambda: cap_state() == "review", 90, lambda: browser.find_element(By.ID, "cap-log").text, procs)
+    poll_until(lambda: cap_state() == "review", 90, lambda: browser.find_element(By.ID, "cap-log").text, procs)
     browser.find_element(By.ID, "cap-discard").click()
-    _until(lambda: cap_state() == "idle", 30, "the discard", procs)
+    poll_until(lambda: cap_state() == "idle", 30, "the discard", procs)
     assert sorted(p.name for p in out.glob("*.mcap")) == ["demo_000.mcap"]
     assert not list((out / ".review").iterdir())
 
     # the simulator stops and comes back under the open page: the view goes on, drives the new one
     sim.stop()
-    _until(lambda: "realtime" not in (_tile(browser, 0).get_attribute("title") or ""), 30, "env0 gone", [view])
+    poll_until(lambda: "realtime" not in (_tile(browser, 0).get_attribute("title") or ""), 30, "env0 gone", [view])
     sim2 = node_procs("sim_node.node", "--params-file", params)
     procs = [sim2, view]
-    _until(lambda: "realtime" in (_tile(browser, 0).get_attribute("title") or ""), 60, "env0 back", procs)
+    poll_until(lambda: "realtime" in (_tile(browser, 0).get_attribute("title") or ""), 60, "env0 back", procs)
     twists.clear()
     press(",")
-    spin_until(lambda: (-1.0, 0.0) in twists, 20, lambda: f"a backward Twist after the restart (got {twists[-5:]})")
+    spinpoll_until(lambda: (-1.0, 0.0) in twists, 20, lambda: f"a backward Twist after the restart (got {twists[-5:]})")
     assert view.alive() and _conn(browser) == "connected"
 
 
@@ -286,12 +271,12 @@ def test_page_shows_disconnected_and_reconnects(node_procs, ros_domain, browser)
     port = _free_port()
     view, url = _view(node_procs, ros_domain, port=port)
     browser.get(url)
-    _until(lambda: _conn(browser) == "connected", 30, "the page to connect", [view])
+    poll_until(lambda: _conn(browser) == "connected", 30, "the page to connect", [view])
     assert view.stop() == 0
-    _until(lambda: _conn(browser) == "disconnected", 30, "the page to show 'disconnected'")
+    poll_until(lambda: _conn(browser) == "disconnected", 30, "the page to show 'disconnected'")
     assert "disconnected" in browser.find_element(By.ID, "conn").text
     view2, _ = _view(node_procs, ros_domain, port=port)
-    _until(lambda: _conn(browser) == "connected", 30, "the page to reconnect", [view2])
+    poll_until(lambda: _conn(browser) == "connected", 30, "the page to reconnect", [view2])
 
 
 def test_a_vector_task_gets_a_state_plot(node_procs, ros_node, ros_domain, browser):
@@ -304,7 +289,7 @@ def test_a_vector_task_gets_a_state_plot(node_procs, ros_node, ros_domain, brows
     answer = ros_node.call(ros_node.node.create_client(Trigger, "/env0/reset"), Trigger.Request(), timeout=60)
     assert answer.success, answer.message
     browser.get(url)
-    _until(lambda: _frames(browser, 0) >= 2, 60, "state plots in env0's tile (re-sent s_0)", [sim, view])
+    poll_until(lambda: _frames(browser, 0) >= 2, 60, "state plots in env0's tile (re-sent s_0)", [sim, view])
     t = _tile(browser, 0)
     assert t.find_element(By.TAG_NAME, "canvas").is_displayed()
     assert not t.find_element(By.TAG_NAME, "img").is_displayed()

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import traceback
-from collections.abc import Iterable
 from typing import Any
 
 import numpy as np
@@ -188,8 +187,3 @@ class EnvWorkers:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def live_seeds(cfg, slots: Iterable[int]) -> dict[int, int]:
-    """Slot ``k``'s env seed, as everywhere in the project: ``seed * 1000 + k``."""
-    return {int(k): cfg.seed * 1000 + int(k) for k in slots}

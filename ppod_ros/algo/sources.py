@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter, deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,6 +57,11 @@ def check_action(action_space, action: np.ndarray):
         # The learner's Gaussian is unbounded; the env executes the action clipped to its box.
         return np.clip(a.reshape(action_space.shape), action_space.low, action_space.high).astype(action_space.dtype)
     raise InvalidAction(f"unsupported action space {action_space}")
+
+
+def live_seeds(cfg, slots: Iterable[int]) -> dict[int, int]:
+    """Slot ``k``'s env seed, the same in ``ppod train`` and in every sim_node: ``seed * 1000 + k``."""
+    return {int(k): cfg.seed * 1000 + int(k) for k in slots}
 
 
 class LiveSlot:
