@@ -44,7 +44,9 @@ class LearnerNode(Node):
         self.reject = LogOnce(self.get_logger())
         self.inputs = rc.StepDecoder(self.codec, self.action_spec, self.reject)
         self.encoded: dict[int, object] = {}  # slot -> the serialized action last published
-        self.session = BatchSession(self.learner, self.n, cfg.ros.batch_wait, self, now=time.monotonic())
+        self.session = BatchSession(
+            self.learner, self.n, cfg.ros.batch_wait, self, now=time.monotonic(), update_timeout=cfg.ros.update_timeout
+        )
         p = cfg.ros.slot_prefix
         self.action_pub = {k: training_publisher(self, Float64MultiArray, p, k, "action") for k in range(self.n)}
         for k in range(self.n):
@@ -58,6 +60,8 @@ class LearnerNode(Node):
         self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, qos("diagnostics"))
         if cfg.ros.diagnostics_period > 0:
             self.create_timer(cfg.ros.diagnostics_period, self._publish_diagnostics)
+        if cfg.ros.update_timeout > 0:  # a lost source must not hold the update (BatchSession.tick)
+            self.create_timer(min(1.0, cfg.ros.update_timeout / 4), lambda: self.session.tick(time.monotonic()))
         self._flush = self.create_timer(max(cfg.ros.batch_wait, 1e-4), lambda: self.session.flush(time.monotonic()))
         self._flush.cancel()
         self.exit_code = 0

@@ -22,7 +22,7 @@ from std_msgs.msg import Float64MultiArray
 
 from ppod_ros.algo.replay import BackgroundSaver
 from ppod_ros.core.protocol import StepMsg
-from ppod_ros.core.sessions.peers import PeerWatch
+from ppod_ros.core.sessions.peers import PeerWatch, SlotCoverage, parse_slots
 from ppod_ros.core.sessions.replay_slots import ReplaySession
 from ppod_ros.experiment import build
 from ppod_ros.ros import codecs as rc
@@ -31,6 +31,7 @@ from ppod_ros.ros.runtime import LogOnce, ResetClients, diagnostic_array, shutdo
 from ppod_ros.ros.topics import StepPublishers, qos, slot_topic, training_subscription
 
 PEER_POLL_PERIOD = 0.5  # s between two looks at who publishes each slot's steps (a restarted sim)
+COVERAGE_GRACE = 10.0  # s after the start before a slot no sim_node announces is reported
 RECORDER_MAX_PENDING = 64  # unpaired halves kept per slot: the recorder may lag behind the lockstep loop
 
 
@@ -82,8 +83,14 @@ class ReplayNode(Node):
                 self, Float64MultiArray, p, k, "action", lambda m, k=k: self._on_action(k, m)
             )
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", qos("diagnostics"))
+        self.coverage: SlotCoverage | None = None
+        self._slots_in = f"{self.get_namespace().rstrip('/')}/{ros.slot_prefix}"  # as sim_node announces it
         if ros.diagnostics_period > 0:
             self.create_timer(ros.diagnostics_period, self._publish_diagnostics)
+            # every sim_node announces its slots on /diagnostics with each message
+            stale = 3.0 * ros.diagnostics_period + 0.5
+            self.coverage = SlotCoverage(self.n, stale, max(COVERAGE_GRACE, stale), time.monotonic())
+            self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, qos("diagnostics"))
         self.peers, self._step_topics, self._peers_at = PeerWatch(), [slot_topic(p, k, "step") for k in slots], 0.0
         self.create_timer(0.1, self._tick)
         s = self.store.stats()
@@ -107,7 +114,15 @@ class ReplayNode(Node):
         self.inputs.pairer.clear(slot)
 
     def log(self, level: str, text: str) -> None:
-        getattr(self.get_logger(), level)(text)
+        # one call site per severity: rclpy keys a logger's calls by caller and refuses a second
+        # severity from the same line ("Logger severity cannot be changed between calls")
+        logger = self.get_logger()
+        if level == "error":
+            logger.error(text)
+        elif level == "warning":
+            logger.warning(text)
+        else:
+            logger.info(text)
 
     # -- callbacks ------------------------------------------------------------------------------
     def _on_step(self, k: int, step) -> None:
@@ -121,6 +136,17 @@ class ReplayNode(Node):
             return
         self.session.on_action(k, a, time.monotonic())
 
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        now = time.monotonic()
+        for st in msg.status:
+            values = {kv.key: kv.value for kv in st.values}
+            if "instance" in values and "slots" in values and values.get("slots_in") == self._slots_in:
+                try:
+                    slots = parse_slots(values["slots"]) if values["slots"] else []
+                except ValueError:
+                    continue
+                self.coverage.announce(values["instance"], st.name.removeprefix("ppod/"), slots, now)
+
     def _tick(self) -> None:
         now = time.monotonic()
         if not self.session.learner_seen:  # start no episode before the learner's publishers are there
@@ -128,6 +154,9 @@ class ReplayNode(Node):
         if now - self._peers_at >= PEER_POLL_PERIOD:
             self._peers_at = now
             self._watch_sources(now)
+            if self.coverage is not None:
+                for level, text in self.coverage.changes(now):
+                    self.log(level, text)
         self.session.tick(now)
         if self.session.save_due(now):
             self.save(background=True)
@@ -152,6 +181,8 @@ class ReplayNode(Node):
         for k, c in enumerate(self.coord.source_counts):
             d.update({f"slot{k}/{kind}": c.get(kind, 0) for kind in ("live", "dr", "dv")})
         d.update(self.session.stats())
+        if self.coverage is not None:
+            d.update(self.coverage.stats(time.monotonic()))
         # D_V's priorities p_i as a JSON list (`ppod view` plots them; not a float, so float readers skip it)
         pr = map(float, self.store.dv_priorities())
         d["dv_priorities"] = json.dumps([round(p, 6) if math.isfinite(p) else None for p in pr])

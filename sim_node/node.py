@@ -9,6 +9,8 @@ only decodes, calls the session and publishes. See docs/ros.md.
 
 from __future__ import annotations
 
+import os
+import socket
 import sys
 import time
 
@@ -22,12 +24,13 @@ from std_srvs.srv import Trigger
 from ppod_ros.algo.sources import LiveSlot, live_seeds
 from ppod_ros.core.config import ConfigError
 from ppod_ros.core.protocol import StepMsg
+from ppod_ros.core.sessions.peers import format_slots
 from ppod_ros.core.sessions.sim_slots import SimSession
 from ppod_ros.envs.teleop import twist_to_action
 from ppod_ros.experiment import build
 from ppod_ros.ros import codecs as rc
 from ppod_ros.ros.params import declare_config
-from ppod_ros.ros.runtime import LogOnce, diagnostic_array, spin_node
+from ppod_ros.ros.runtime import LogOnce, diagnostic_array, shutdown_logger, spin_node
 from ppod_ros.ros.topics import StepPublishers, qos, slot_topic, training_subscription
 
 
@@ -81,6 +84,12 @@ class SimNode(Node):
         if ros.diagnostics_period > 0:
             self.create_timer(ros.diagnostics_period, self._publish_diagnostics)
         self._t0 = time.monotonic()
+        # who serves which slots, unique across the machines of a run (replay_node's SlotCoverage)
+        self._announce = {
+            "slots": format_slots(lives),
+            "slots_in": f"{self.get_namespace().rstrip('/')}/{p}",  # stacks in other namespaces are not ours
+            "instance": f"{socket.gethostname()}:{os.getpid()}",
+        }
         self.get_logger().info(
             f"{cfg.env_id}: slots {first}..{first + num - 1} in namespaces {self.get_namespace().rstrip('/')}/{p}<k>, "
             f"mode {ros.mode}, {self.codec.kind} observations {self.codec.shape}"
@@ -127,11 +136,16 @@ class SimNode(Node):
     def _publish_diagnostics(self) -> None:
         s = self.session.stats(time.monotonic() - self._t0)
         s.update({f"dropped/{k}": v for k, v in self.reject.counts.items()})
+        s.update(self._announce)
         self.diag_pub.publish(
             diagnostic_array(self, f"ppod/{self.get_name()}", f"{s['steps']} steps, mode {self.cfg.ros.mode}", s)
         )
 
     def close(self) -> None:
+        s = self.session.stats(time.monotonic() - self._t0)
+        shutdown_logger(self).info(
+            f"slots {self._announce['slots']}: {s['episodes']} episodes, {s['steps']} steps served"
+        )
         self.session.close()
 
 

@@ -234,3 +234,27 @@ def test_the_update_runs_with_its_own_torch_thread_count_and_acting_keeps_its_ow
         assert seen == [2] and torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_a_lost_slot_does_not_hold_the_update_forever():
+    """update_without: the held slots are updated on and answered; the quiet slot's partial rows
+    are dropped (not counted as frames) and its next step starts a new share."""
+    cfg = corridor_cfg(num_envs=3, **{"ppo.num_steps": 3})
+    env = gym.make("ppod_ros/Corridor-v0")
+    learner = make_learner(cfg, env, 3)
+    obs = np.zeros(env.observation_space.shape, np.float32)
+    a = np.array([0.0])
+    learner.act({0: StepMsg(1, 0, obs), 1: StepMsg(2, 0, obs), 2: StepMsg(3, 0, obs)})
+    learner.act({2: StepMsg(3, 1, obs, action=a)})  # slot 2: one row, then its sim dies
+    for t in (1, 2, 3):
+        out = learner.act({0: StepMsg(1, t, obs, action=a), 1: StepMsg(2, t, obs, action=a)})
+    assert set(learner.held) == {0, 1} and learner.updates == 0 and learner.frames == 7
+    assert learner.update_without([]) == {} and learner.update_without([0]) == {}  # slot 2 not quiet
+    out = learner.update_without([2])
+    assert learner.updates == 1 and set(out) == {0, 1} and not learner.held
+    assert out[0].key == (1, 3) and out[1].key == (2, 3)
+    assert learner.frames == 6 and learner.stats()["dropped_rows"] == 1 and learner.partial_updates == 1
+    assert learner.storage.ptr.tolist() == [0, 0, 0]
+    learner.act({2: StepMsg(9, 0, obs)})  # the slot's new sim starts an episode: a new share
+    out = learner.act({2: StepMsg(9, 1, obs, action=a)})
+    assert set(out) == {2} and learner.storage.ptr.tolist() == [0, 0, 1]

@@ -3,6 +3,8 @@ same types, recording into D_R / D_V with the learner's values, demo bags of ano
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import yaml
@@ -136,3 +138,24 @@ def test_replayed_episode_looks_like_a_live_one(node_procs, ros_node, tmp_path):
         assert ep.meta["source"] == "live" and (ep.terminated[-1] or ep.truncated[-1])
         assert np.allclose(ep.values[:-1], 0.01 * np.arange(len(ep)), equal_nan=True)
         assert np.all(ep.logps == -1.386)
+
+
+def test_the_replay_node_logs_each_severity_its_session_asks_for(ros_env, ros_domain, tmp_path):
+    """The session logs info, warnings and errors through one port; rclpy refuses a second severity
+    from one call site, which once took the node down at its first warning after an info line."""
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    from replay_node.node import ReplayNode
+
+    repo = Path(__file__).resolve().parents[1]
+    args = ["replay_node", "--ros-args", "--params-file", str(repo / "config" / "test_corridor.yaml")]
+    args += ["-p", f"run_dir:={tmp_path / 'run'}", "-p", f"demo_dir:={repo / 'ppod_ros/data/demos/corridor'}"]
+    rclpy.init(args=args, domain_id=ros_domain, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        node = ReplayNode(args)
+        for level in ("info", "warning", "error", "info", "warning"):
+            node.log(level, f"a {level} line from the session")
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown()

@@ -360,3 +360,28 @@ def test_real_learner_start_on_a_full_slot_after_a_restart_is_held_not_a_crash()
     for t in range(3):
         learner.act({1: obs_step(env, 2, t)})
     assert learner.updates == 1 and not learner.held
+
+
+def test_real_learner_updates_without_a_slot_silent_for_update_timeout():
+    learner, env = real_learner(2, 3)
+    port = FakePort()
+    s = BatchSession(learner, 2, WAIT, port, now=0.0, update_timeout=5.0)
+    s.offer(0, obs_step(env, 1, 0), 0.0)
+    s.offer(1, obs_step(env, 2, 0), 0.0)  # slot 1's source dies after its first step
+    for t in (1, 2, 3):
+        s.offer(0, obs_step(env, 1, t), float(t))
+        s.flush(t + 0.01)
+    assert 0 in learner.held and learner.updates == 0
+    assert s.tick(4.9) == [] and learner.updates == 0  # slot 1 silent for 4.9 s: not yet
+    assert s.tick(5.0) == [1]
+    assert learner.updates == 1 and port.keys()[-1] == (0, (1, 3)) and not learner.held
+    assert s.awaited_slots == {0}  # the silent slot is not waited for in the batches after
+    assert s.tick(6.0) == []  # nothing held: nothing to do
+    learner, env = real_learner(2, 3)
+    never = BatchSession(learner, 2, WAIT, FakePort(), now=0.0)  # update_timeout 0: wait for every slot
+    never.offer(0, obs_step(env, 1, 0), 0.0)
+    never.offer(1, obs_step(env, 2, 0), 0.0)
+    for t in (1, 2, 3):
+        never.offer(0, obs_step(env, 1, t), float(t))
+        never.flush(t + 0.01)
+    assert 0 in learner.held and never.tick(1e9) == [] and learner.updates == 0

@@ -300,3 +300,30 @@ def test_recurrent_minibatches_reproduce_rollout_logps_and_values():
         for mb in st.minibatches(3, recurrent=False, generator=0):
             out = model.evaluate(mb["obs"], mb["hidden0"], mb["starts"], mb["actions"])
             assert (out["logp"] - mb["logps"]).abs().max() < 1e-6
+
+
+def test_a_subset_of_envs_gives_the_same_returns_as_those_envs_in_the_whole_rollout():
+    """An update that leaves a lost slot out computes GAE over the others exactly as before."""
+    rng = np.random.default_rng(3)
+    st = RolloutStorage(6, 4, (2,), np.float32, 1, 0)
+    term = rng.random((6, 4)) < 0.2
+    trunc = (rng.random((6, 4)) < 0.2) & ~term
+    _fill(
+        st,
+        obs=rng.normal(size=(6, 4, 2)).astype(np.float32),
+        rewards=rng.normal(size=(6, 4)),
+        values=rng.normal(size=(6, 4)),
+        terminated=term,
+        truncated=trunc,
+        final_values=rng.normal(size=(6, 4)),
+    )
+    last = rng.normal(size=4)
+    st.compute_returns(last, 0.99, 0.95)
+    sub = st.subset([3, 1])
+    assert sub.num_envs == 2 and sub.ptr.tolist() == [6, 6] and sub.full
+    np.testing.assert_array_equal(sub.obs, st.obs[:, [3, 1]])
+    sub.compute_returns(last[[3, 1]], 0.99, 0.95)
+    np.testing.assert_allclose(sub.advantages, st.advantages[:, [3, 1]], rtol=1e-6)
+    np.testing.assert_allclose(sub.returns, st.returns[:, [3, 1]], rtol=1e-6)
+    sub.obs[0, 0] = 42.0  # a copy: the whole rollout is untouched
+    assert not (st.obs[0, 3] == 42.0).any()

@@ -159,6 +159,9 @@ class PolicyServer:
     def done(self) -> bool:
         return 0 < self.episodes <= len(self.finished)  # episodes 0: serve until stopped
 
+    def update_without(self, quiet) -> dict:
+        return {}  # no update to wait for
+
     def act(self, msgs: dict) -> dict:
         from ppod_ros.core.protocol import ActionMsg
 

@@ -13,7 +13,10 @@ from correctly.
 
 Rollouts: every slot contributes ``num_steps`` transitions. A slot whose share is full is held
 (its step is answered after the update, with the new policy); the update runs when all slots are
-full. In-process all slots fill together; over ROS the hold absorbs jitter between slots.
+full. In-process all slots fill together; over ROS the hold absorbs jitter between slots. A slot
+whose source is lost (a sim machine that died) would hold the update forever: the learner node's
+session then runs it without that slot (:meth:`Learner.update_without`, after ``ros.update_timeout``
+seconds of silence), dropping the slot's partial rows.
 """
 
 from __future__ import annotations
@@ -120,6 +123,9 @@ class Learner:
         self.joined = [False] * num_slots  # the slot's current episode has been seen since the start
         self.adopted = 0  # episodes joined mid-way (see act)
         self.replaced_held = 0  # held steps given up for a new episode's start (see act)
+        self.partial_updates = 0  # updates run without some slots (update_without)
+        self.dropped_rows = 0  # rows of those slots dropped then
+        self._left_out: tuple[int, ...] = ()  # the slots the last update ran without
         self.held: dict[int, tuple[StepMsg, np.ndarray, bool]] = {}
         self.last_values = np.zeros(num_slots, dtype=np.float32)
         self.frames = 0  # transitions trained on (live and replayed alike)
@@ -274,23 +280,50 @@ class Learner:
             value=float(value),
         )
 
-    def _update(self) -> None:
+    def _update(self, slots: list[int] | None = None) -> None:
+        storage = self.storage if slots is None else self.storage.subset(slots)
+        last = self.last_values if slots is None else self.last_values[slots]
         if self.reward_transform is not None:
-            self.reward_transform(self.storage)
-        self.storage.compute_returns(self.last_values, self.gamma, self.lam)
-        self.last_update_stats = self.ppo.update(self.storage)
+            self.reward_transform(storage)
+        storage.compute_returns(last, self.gamma, self.lam)
+        self.last_update_stats = self.ppo.update(storage)
         self.storage.reset()
 
-    def _update_and_release(self) -> dict[int, ActionMsg]:
+    def update_without(self, quiet) -> dict[int, ActionMsg]:
+        """Run the update now with the held slots only, leaving out ``quiet`` ones (their source is
+        lost: a sim machine that died), and answer the held slots. The quiet slots' partial rows are
+        dropped, and not counted as frames; each one's next step starts its new share. Nothing
+        happens (``{}``) unless some slots are held and every other slot is in ``quiet``."""
+        quiet = set(quiet)
+        missing = [k for k in range(self.num_slots) if k not in self.held]
+        if not self.held or not set(missing) <= quiet:
+            return {}
+        dropped = int(self.storage.ptr[missing].sum())
+        self.frames -= dropped
+        self.dropped_rows += dropped
+        self.partial_updates += 1
+        if self.logger is not None and tuple(missing) != self._left_out:
+            self.logger(
+                f"update {self.updates + 1} and those after it without slots {', '.join(map(str, missing))}: "
+                f"nothing from them for a while (ros.update_timeout); {dropped} of their rows dropped"
+            )
+        self._left_out = tuple(missing)
+        return self._update_and_release(sorted(self.held))
+
+    def _update_and_release(self, slots: list[int] | None = None) -> dict[int, ActionMsg]:
         acting = torch.get_num_threads()
         if self.update_threads and self.update_threads != acting:
             torch.set_num_threads(self.update_threads)
             try:
-                self._update()
+                self._update(slots)
             finally:
                 torch.set_num_threads(acting)
         else:
-            self._update()
+            self._update(slots)
+        if slots is None and self._left_out:
+            if self.logger is not None:
+                self.logger(f"update {self.updates + 1}: with every slot again")
+            self._left_out = ()
         self.updates += 1
         now = time.perf_counter()
         t_prev, f_prev = self._fps_mark
@@ -337,6 +370,8 @@ class Learner:
             "fps": self.fps,
             "adopted": self.adopted,
             "replaced_held": self.replaced_held,
+            "partial_updates": self.partial_updates,
+            "dropped_rows": self.dropped_rows,
         }
         s.update({f"loss/{k}": v for k, v in self.last_update_stats.items()})
         return s

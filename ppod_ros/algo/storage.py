@@ -153,6 +153,35 @@ class RolloutStorage:
         self.ptr[:] = 0
         self.returns_computed = False
 
+    def subset(self, env_ids) -> RolloutStorage:
+        """A new storage holding a copy of the given envs' rows (in that order), pointers included:
+        the update of a rollout some envs could not finish (their source was lost) runs on the rest."""
+        ids = np.asarray(env_ids, dtype=np.int64).reshape(-1)
+        sub = RolloutStorage.__new__(RolloutStorage)
+        sub.num_steps, sub.num_envs = self.num_steps, int(ids.shape[0])
+        sub.obs_shape, sub.obs_dtype = self.obs_shape, self.obs_dtype
+        sub.action_dim, sub.hidden_size = self.action_dim, self.hidden_size
+        for name in self._PER_ENV:
+            setattr(sub, name, np.ascontiguousarray(getattr(self, name)[:, ids]))
+        sub.ptr = self.ptr[ids].copy()
+        sub.returns_computed = False
+        return sub
+
+    _PER_ENV = (
+        "obs",
+        "hidden",
+        "starts",
+        "actions",
+        "logps",
+        "values",
+        "rewards",
+        "terminated",
+        "truncated",
+        "final_values",
+        "advantages",
+        "returns",
+    )
+
     def _require_full(self, what: str) -> None:
         if not self.full:
             raise RuntimeError(f"{what} needs a full rollout; env pointers are {self.ptr.tolist()} of {self.num_steps}")

@@ -183,6 +183,8 @@ class RosConfig:
     """replay_node: save the replay store at least this often (background); 0: by episodes and at shutdown"""
     batch_wait: float = 0.002
     """learner_node: wait up to this many seconds for the other slots' steps before a partial batch"""
+    update_timeout: float = 10.0
+    """learner_node: update without slots silent this long (s; a lost sim machine), their rows dropped; 0: wait"""
     resume: bool = False
     """replay_node, learner_node: continue from run_dir (the launcher sets it when it respawns them)"""
     train: bool = True

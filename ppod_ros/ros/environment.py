@@ -15,6 +15,14 @@ the default range, which sends multicast out of the network interface).
 
 Domain id: the user's ``ROS_DOMAIN_ID`` if set, else :data:`DEFAULT_DOMAIN_ID` (0, the ROS default,
 so standard ROS tools on this machine see the stack without configuration).
+
+Across machines (``ppod launch --discovery``, docs/multihost.md), :func:`discovery_environment`
+widens discovery only when asked, in one of two ways ROS 2 and Fast DDS support:
+
+* ``subnet``: ``ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET`` (multicast on the local networks), plus
+  ``ROS_STATIC_PEERS`` (unicast addresses, ``;``-separated) for machines multicast does not reach;
+* ``server``: a Fast DDS Discovery Server (``fast-discovery-server``, shipped in the venv) at
+  ``ROS_DISCOVERY_SERVER=HOST:PORT``: every participant talks only to it, no multicast at all.
 """
 
 from __future__ import annotations
@@ -24,6 +32,11 @@ from pathlib import Path
 
 DISCOVERY_VAR = "ROS_AUTOMATIC_DISCOVERY_RANGE"
 DISCOVERY_DEFAULT = "LOCALHOST"
+STATIC_PEERS_VAR = "ROS_STATIC_PEERS"
+SERVER_VAR = "ROS_DISCOVERY_SERVER"
+NARROW_RANGES = ("LOCALHOST", "OFF")  # what ppod launch accepts from the environment without --discovery
+DISCOVERY_MODES = ("local", "subnet", "server")
+DEFAULT_SERVER_PORT = 11811  # Fast DDS's
 DOMAIN_VAR = "ROS_DOMAIN_ID"
 DEFAULT_DOMAIN_ID = 0
 MAX_DOMAIN_ID = 232  # rmw_fastrtps: domain ids 0..232 map to valid UDP ports
@@ -128,3 +141,85 @@ def cleanup_shm(before: set[str] | None = None) -> list[str]:
         except OSError:
             pass
     return removed
+
+
+def discovery_environment(env: dict, mode: str, peers: list[str] | None = None, server: str | None = None) -> dict:
+    """``env`` (from :func:`ros_environment`) set for discovery ``mode``; ``ValueError`` says what is wrong.
+
+    * ``local`` keeps discovery on this machine and refuses an environment that would widen it
+      (a ``ROS_AUTOMATIC_DISCOVERY_RANGE`` other than LOCALHOST/OFF, ``ROS_STATIC_PEERS`` or
+      ``ROS_DISCOVERY_SERVER``): widening is asked for with ``--discovery``, never inherited by
+      accident;
+    * ``subnet`` sets the range to SUBNET and ``ROS_STATIC_PEERS`` to ``peers`` (if given);
+    * ``server`` sets ``ROS_DISCOVERY_SERVER`` to ``server`` (``HOST[:PORT]``, else the
+      environment's) and the range to SUBNET (LOCALHOST would bind Fast DDS to the loopback, where
+      the server on another machine cannot be reached).
+    """
+    env = dict(env)
+    if mode not in DISCOVERY_MODES:
+        raise ValueError(f"--discovery must be one of {', '.join(DISCOVERY_MODES)}, got {mode!r}")
+    if mode == "local":
+        wide = [
+            f"{k}={env[k]}"
+            for k in (DISCOVERY_VAR, STATIC_PEERS_VAR, SERVER_VAR)
+            if env.get(k) and not (k == DISCOVERY_VAR and env[k].upper() in NARROW_RANGES)
+        ]
+        if peers or server:
+            wide.append("--peers/--discovery-server")
+        if wide:
+            raise ValueError(
+                f"{', '.join(wide)} would widen DDS discovery beyond this machine; pass --discovery subnet "
+                "(or --discovery server) to do that on purpose, or unset it (docs/multihost.md)"
+            )
+        return env
+    env[DISCOVERY_VAR] = "SUBNET"
+    if mode == "subnet":
+        if server:
+            raise ValueError("--discovery-server goes with --discovery server")
+        env.pop(SERVER_VAR, None)
+        if peers:
+            env[STATIC_PEERS_VAR] = ";".join(peers)
+        return env
+    if peers:
+        raise ValueError("--peers goes with --discovery subnet (a discovery server replaces them)")
+    env.pop(STATIC_PEERS_VAR, None)
+    address = server or env.get(SERVER_VAR, "")
+    if not address:
+        raise ValueError("--discovery server needs the server's address: --discovery-server HOST[:PORT]")
+    env[SERVER_VAR] = server_address(address)
+    return env
+
+
+def server_address(text: str) -> str:
+    """``'10.0.0.1'`` -> ``'10.0.0.1:11811'``; one server only (``ValueError`` otherwise)."""
+    text = text.strip()
+    if ";" in text or not text:
+        raise ValueError(f"one discovery server address HOST[:PORT] is supported, got {text!r}")
+    host, sep, port = text.rpartition(":") if ":" in text else (text, "", "")
+    if not sep:
+        return f"{text}:{DEFAULT_SERVER_PORT}"
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"discovery server address must be HOST[:PORT], got {text!r}")
+    return f"{host}:{port}"
+
+
+def describe_discovery(env: dict) -> str:
+    """One line for the launcher's start message."""
+    if env.get(SERVER_VAR):
+        return f"discovery server {env[SERVER_VAR]}"
+    text = f"{DISCOVERY_VAR}={env.get(DISCOVERY_VAR, '')}"
+    if env.get(STATIC_PEERS_VAR):
+        text += f", {STATIC_PEERS_VAR}={env[STATIC_PEERS_VAR]}"
+    return text
+
+
+def library_path(env: dict) -> str:
+    """``LD_LIBRARY_PATH`` for the ROS wheels' native programs (``fast-discovery-server``): what the
+    wheels' bootstrapper gives Python processes, ``<venv>/lib`` and ``site-packages/ros_*.libs``."""
+    import sys
+    import sysconfig
+
+    parts = [str(Path(sys.prefix) / "lib")]
+    parts += sorted(str(p) for p in Path(sysconfig.get_paths()["purelib"]).glob("ros_*.libs") if p.is_dir())
+    parts += [p for p in env.get("LD_LIBRARY_PATH", "").split(os.pathsep) if p and p not in parts]
+    return os.pathsep.join(parts)

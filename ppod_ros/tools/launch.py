@@ -21,6 +21,16 @@ available from the wheels).
   continue from ``run_dir``); without, the stack is stopped and the launcher exits with code 1.
 * When ``learner_node`` exits with code 0 (frame budget reached) the other nodes are stopped and the
   launcher exits with 0.
+
+Across machines (docs/multihost.md) every machine runs ``ppod launch`` with the same config and
+its part of the stack:
+
+* ``--nodes sim,replay,learner,discovery`` (any subset; default the first three): ``discovery``
+  is a Fast DDS Discovery Server (``fast-discovery-server`` from the venv) at ``--discovery-server``;
+* ``--slots A-B``: the slots this machine's sims serve (split over ``ros.sim_processes`` processes,
+  named ``sim_node_<first>_<last>`` so that names stay unique across machines);
+* ``--discovery local|subnet|server`` (default ``local``: LOCALHOST, and an environment that
+  would widen discovery is refused); ``--peers`` (subnet) and ``--discovery-server`` (server).
 """
 
 from __future__ import annotations
@@ -37,11 +47,23 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ppod_ros.core.config import Config, write_params_file
-from ppod_ros.ros.environment import DEFAULT_DOMAIN_ID, effective_domain_id, ros_environment
+from ppod_ros.core.sessions.peers import format_slots, parse_slots
+from ppod_ros.ros.environment import (
+    DEFAULT_DOMAIN_ID,
+    DISCOVERY_MODES,
+    SERVER_VAR,
+    describe_discovery,
+    discovery_environment,
+    effective_domain_id,
+    library_path,
+    ros_environment,
+)
 
 COLOURS = ("\033[36m", "\033[33m", "\033[35m", "\033[32m", "\033[34m", "\033[31m")
 RESET = "\033[0m"
 MAX_RESPAWNS = 20  # per node; a node that keeps dying stops the stack
+ROLES = ("sim", "replay", "learner", "discovery")
+DEFAULT_ROLES = ("sim", "replay", "learner")
 
 
 def _set_pdeathsig() -> None:  # runs in the child between fork and exec
@@ -69,6 +91,8 @@ class NodeSpec:
     module: str  # 'sim_node.node'
     extra: list[str] = field(default_factory=list)  # more --ros-args
     resume_on_respawn: bool = False
+    argv: list[str] | None = None  # a program that is not a node (the discovery server): run as is
+    env: dict[str, str] = field(default_factory=dict)  # added to the stack's environment
 
 
 class _Child:
@@ -138,6 +162,8 @@ class Launcher:
     # -- processes --------------------------------------------------------------------------
     def command(self, child: _Child) -> list[str]:
         s = child.spec
+        if s.argv is not None:
+            return list(s.argv)
         cmd = [
             self.python,
             "-m",
@@ -155,6 +181,7 @@ class Launcher:
 
     def start(self, child: _Child) -> None:
         env = dict(self.env)
+        env.update(child.spec.env)
         env.setdefault("PYTHONUNBUFFERED", "1")
         if self.colour:
             env.setdefault("RCUTILS_COLORIZED_OUTPUT", "1")
@@ -260,23 +287,71 @@ class Launcher:
 
 
 # --- config -> parameter file -------------------------------------------------------------------
-def node_specs(cfg: Config) -> list[NodeSpec]:
-    n = cfg.num_envs
-    k = max(1, min(cfg.ros.sim_processes, n))
-    specs = [NodeSpec("replay_node", "replay_node.node", resume_on_respawn=True)]
-    if k == 1:
-        specs.append(NodeSpec("sim_node", "sim_node.node"))
-    else:
-        first = 0
-        for i in range(k):
-            size = n // k + (1 if i < n % k else 0)
-            specs.append(
-                NodeSpec(
-                    f"sim_node_{i}", "sim_node.node", ["-p", f"ros.first_slot:={first}", "-p", f"ros.num_slots:={size}"]
-                )
+def parse_roles(text: str) -> tuple[str, ...]:
+    """``'replay,learner'`` -> ``('replay', 'learner')``, in the order they start; ``ValueError`` if unknown."""
+    roles = [r.strip().removesuffix("_node") for r in text.split(",") if r.strip()]
+    bad = [r for r in roles if r not in ROLES]
+    if bad or not roles:
+        raise ValueError(f"--nodes takes a comma-separated subset of {','.join(ROLES)}, got {text!r}")
+    return tuple(r for r in ("discovery", "replay", "sim", "learner") if r in roles)
+
+
+def _split(slots: list[int], k: int) -> list[list[int]]:
+    k = max(1, min(k, len(slots)))
+    out, first = [], 0
+    for i in range(k):
+        size = len(slots) // k + (1 if i < len(slots) % k else 0)
+        out.append(slots[first : first + size])
+        first += size
+    return out
+
+
+def node_specs(
+    cfg: Config,
+    roles: tuple[str, ...] = DEFAULT_ROLES,
+    slots: list[int] | None = None,
+    server: str | None = None,
+    python: str | None = None,
+) -> list[NodeSpec]:
+    """The processes of this machine's part of the stack.
+
+    ``slots`` (``--slots``): the sims serve these (one contiguous range) and are named
+    ``sim_node_<first>_<last>``; without it they serve every slot, as ``sim_node`` (or ``sim_node_<i>``
+    with ``ros.sim_processes`` > 1). ``server`` (``HOST:PORT``) is the discovery server's address."""
+    specs = []
+    if "discovery" in roles:
+        if not server:
+            raise ValueError(
+                "--nodes discovery runs the discovery server: give its address, --discovery-server HOST:PORT"
             )
-            first += size
-    specs.append(NodeSpec("learner_node", "learner_node.node", resume_on_respawn=True))
+        host, _, port = server.rpartition(":")
+        exe = Path(python or sys.executable).parent / "fast-discovery-server"
+        specs.append(
+            NodeSpec(
+                "discovery_server",
+                "",
+                argv=[str(exe), "-i", "0", "-l", host, "-p", port],
+                env={"LD_LIBRARY_PATH": library_path(os.environ)},
+            )
+        )
+    if "replay" in roles:
+        specs.append(NodeSpec("replay_node", "replay_node.node", resume_on_respawn=True))
+    if "sim" in roles:
+        named = slots is not None
+        slots = list(range(cfg.num_envs)) if slots is None else slots
+        if slots != list(range(slots[0], slots[-1] + 1)):
+            raise ValueError(f"--slots takes one range A-B, got {format_slots(slots)}")
+        parts = _split(slots, cfg.ros.sim_processes)
+        for i, part in enumerate(parts):
+            if named:
+                name = f"sim_node_{part[0]}_{part[-1]}"
+            else:
+                name = "sim_node" if len(parts) == 1 else f"sim_node_{i}"
+            extra = [] if part == list(range(cfg.num_envs)) else ["-p", f"ros.first_slot:={part[0]}"]
+            extra += [] if not extra else ["-p", f"ros.num_slots:={len(part)}"]
+            specs.append(NodeSpec(name, "sim_node.node", extra))
+    if "learner" in roles:
+        specs.append(NodeSpec("learner_node", "learner_node.node", resume_on_respawn=True))
     return specs
 
 
@@ -295,6 +370,27 @@ def main(argv: list[str] | None = None) -> int:
         help=f"ROS_DOMAIN_ID for the stack (default: $ROS_DOMAIN_ID, else {DEFAULT_DOMAIN_ID})",
     )
     ap.add_argument("--respawn", action="store_true", help="restart nodes that die (ros.respawn)")
+    ap.add_argument(
+        "--nodes",
+        default=",".join(DEFAULT_ROLES),
+        help=f"this machine's part of the stack, a subset of {','.join(ROLES)} (default: {','.join(DEFAULT_ROLES)})",
+    )
+    ap.add_argument("--slots", default=None, metavar="A-B", help="the slots this machine's sims serve (default: all)")
+    ap.add_argument(
+        "--discovery",
+        choices=DISCOVERY_MODES,
+        default="local",
+        help="local: this machine only (default); subnet: multicast + --peers; server: --discovery-server",
+    )
+    ap.add_argument(
+        "--peers", default=None, metavar="HOST[,HOST]", help="--discovery subnet: unicast peers (ROS_STATIC_PEERS)"
+    )
+    ap.add_argument(
+        "--discovery-server",
+        default=None,
+        metavar="HOST[:PORT]",
+        help=f"--discovery server: the Fast DDS Discovery Server (default: ${SERVER_VAR})",
+    )
     add_override_arguments(ap)
     ap.add_argument(
         "--grace", type=float, default=10.0, help="seconds between SIGINT and SIGTERM when stopping (default 10)"
@@ -307,31 +403,39 @@ def main(argv: list[str] | None = None) -> int:
     overrides = overrides_from_args(args)
     try:
         cfg = load_config(args.config, overrides)
-    except ConfigError as exc:
+        roles = parse_roles(args.nodes)
+        slots = parse_slots(args.slots, cfg.num_envs) if args.slots is not None else None
+        if slots is not None and "sim" not in roles:
+            raise ValueError("--slots says which slots this machine's sims serve: add sim to --nodes")
+    except (ConfigError, ValueError) as exc:
         print(f"ppod launch: {exc}", file=sys.stderr)
         return 2
-    try:  # the env id, the demonstrations and their shape, before any node starts
-        from ppod_ros.experiment import preflight
-
-        preflight(cfg, log=lambda text: print(f"ppod launch: {text}", file=sys.stderr))
-    except ConfigError as exc:
-        print(f"ppod launch: {exc}", file=sys.stderr)
-        return 2
-    if args.respawn:
-        cfg = dataclasses.replace(cfg, ros=dataclasses.replace(cfg.ros, respawn=True))
     try:
         env = ros_environment(domain_id=args.domain_id)
         domain = effective_domain_id(env)
+        peers = [p.strip() for p in args.peers.split(",") if p.strip()] if args.peers else None
+        env = discovery_environment(env, args.discovery, peers=peers, server=args.discovery_server)
+        specs = node_specs(cfg, roles, slots, server=env.get(SERVER_VAR))
     except ValueError as exc:
         print(f"ppod launch: {exc}", file=sys.stderr)
         return 2
+    if "replay" in roles or "learner" in roles:
+        try:  # the env id, the demonstrations and their shape, before any node starts
+            from ppod_ros.experiment import preflight
+
+            preflight(cfg, log=lambda text: print(f"ppod launch: {text}", file=sys.stderr))
+        except ConfigError as exc:
+            print(f"ppod launch: {exc}", file=sys.stderr)
+            return 2
+    if args.respawn:
+        cfg = dataclasses.replace(cfg, ros=dataclasses.replace(cfg.ros, respawn=True))
     env["ROS_DOMAIN_ID"] = str(domain)
     run_dir = Path(cfg.run_dir)
     params = write_params_file(
         cfg, run_dir / "launch_params.yaml", "written by `ppod launch`: the merged config every node of this run loaded"
     )
     launcher = Launcher(
-        node_specs(cfg),
+        specs,
         params,
         env,
         run_dir / "logs",
@@ -340,11 +444,15 @@ def main(argv: list[str] | None = None) -> int:
         grace=args.grace,
         colour=False if args.no_color else None,
     )
+    part = "" if set(roles) == set(DEFAULT_ROLES) and slots is None else f"; nodes {','.join(roles)}"
+    if slots is not None:
+        part += f", slots {format_slots(slots)}"
     launcher.say(
-        f"{cfg.algo} on {cfg.env_id}, {cfg.num_envs} slots; ROS_DOMAIN_ID={domain}, "
-        f"ROS_AUTOMATIC_DISCOVERY_RANGE={env['ROS_AUTOMATIC_DISCOVERY_RANGE']}; run_dir {run_dir}; "
-        f"parameters {params}"
+        f"{cfg.algo} on {cfg.env_id}, {cfg.num_envs} slots{part}; ROS_DOMAIN_ID={domain}, "
+        f"{describe_discovery(env)}; run_dir {run_dir}; parameters {params}"
     )
+    if args.discovery != "local":
+        launcher.say(f"discovery widened beyond this machine on purpose (--discovery {args.discovery})")
     return launcher.run()
 
 

@@ -18,6 +18,12 @@ answered again with the very action published for it (acting again would advance
 per-slot state a second time, and the source may already have executed the first answer); a duplicate
 of a step still held for the update is only counted, its answer comes with the update.
 
+A lost source. The update runs once every slot has its ``num_steps`` rows, so a slot whose source
+died (a sim machine that lost power) would hold it, and every other slot with it, forever.
+:meth:`BatchSession.tick` lets the learner update without the slots that have sent nothing for
+``update_timeout`` seconds while others are held (:meth:`ppod_ros.algo.learner.Learner.update_without`);
+they rejoin with their next step.
+
 Also: a step older than the slot's last one in the same episode is stale (a late re-publish) and
 dropped; a second step for a slot that already has one waiting forces the earlier one to be answered
 first, so a slot's steps reach the learner in order; a step the learner rejected does not count as
@@ -65,6 +71,10 @@ class BatchLearner(Protocol):
         """Answers (a subset of) ``msgs`` and any held slots released by an update."""
         ...
 
+    def update_without(self, quiet) -> dict[int, ActionMsg]:
+        """Update now without the ``quiet`` slots if every slot not held is among them; answers the held."""
+        ...
+
 
 class BatchPort(Protocol):
     """What the session asks of its node."""
@@ -86,11 +96,22 @@ class BatchPort(Protocol):
 class BatchSession:
     """Collects paired steps per slot, answers them in batches through ``learner``, publishes via ``out``."""
 
-    def __init__(self, learner: BatchLearner, num_slots: int, batch_wait: float, out: BatchPort, now: float):
-        """``now``: the session's start, for ``steps_per_s`` (and the throughput clock before the first step)."""
+    def __init__(
+        self,
+        learner: BatchLearner,
+        num_slots: int,
+        batch_wait: float,
+        out: BatchPort,
+        now: float,
+        update_timeout: float = 0.0,
+    ):
+        """``now``: the session's start, for ``steps_per_s`` (and the throughput clock before the first step).
+        ``update_timeout``: seconds of silence after which a slot no longer holds the update (0: never)."""
         self.learner = learner
         self.num_slots = int(num_slots)
         self.batch_wait = float(batch_wait)
+        self.update_timeout = float(update_timeout)
+        self._heard = [now] * self.num_slots  # when each slot last offered a step
         self.out = out
         self.t0 = now
         self.t_first: float | None = None  # first step handed to the learner (throughput clock)
@@ -109,6 +130,7 @@ class BatchSession:
         """A complete step (observation and record paired) arrived for ``slot``."""
         if not 0 <= slot < self.num_slots:
             raise ValueError(f"slot {slot} outside 0..{self.num_slots - 1}")
+        self._heard[slot] = now
         last = self._last_in[slot]
         if last == step.key:  # a re-published step: answer it again (if answered yet)
             self.duplicates += 1
@@ -133,6 +155,23 @@ class BatchSession:
         self.out.cancel_flush()
         if self._ready:
             self._act(now)
+
+    def tick(self, now: float) -> list[int]:
+        """Called periodically: when slots are held for the update and every other slot has been
+        silent for ``update_timeout`` s, update without those; returns the slots left out."""
+        held = self.learner.held
+        if self.update_timeout <= 0 or not held:
+            return []
+        quiet = [k for k in range(self.num_slots) if k not in held and now - self._heard[k] >= self.update_timeout]
+        if len(quiet) + len(held) < self.num_slots:
+            return []
+        answers = self.learner.update_without(quiet)
+        if not answers:
+            return []
+        for k in quiet:  # their next step is a new share; what they had awaited is void
+            self._outstanding.discard(k)
+        self._publish(answers)
+        return quiet
 
     # -- queries ----------------------------------------------------------------------------------
     @property
@@ -200,7 +239,10 @@ class BatchSession:
                 # it does not count as received, so the step it expects is still welcome
                 self._last_in[k] = previous[k]
                 self._done_slots.discard(k)
-        for k, a in answers.items():  # may include held slots released by an update
+        self._publish(answers)  # may include held slots released by an update
+
+    def _publish(self, answers: dict[int, ActionMsg]) -> None:
+        for k, a in answers.items():
             self.out.publish_action(k, a)
             self._last_out[k] = a
             if k in self._done_slots:

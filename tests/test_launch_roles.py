@@ -1,0 +1,124 @@
+"""`ppod launch` across machines without DDS: which processes a machine's part starts, and the
+discovery environment it gets (widened only when asked)."""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import pytest
+
+from ppod_ros.core.config import load_config
+from ppod_ros.ros import environment as rosenv
+from ppod_ros.tools import launch
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def cfg():
+    return load_config(REPO / "config" / "test_corridor.yaml")
+
+
+def _names(specs):
+    return [s.name for s in specs]
+
+
+def test_the_whole_stack_by_default(cfg):
+    specs = launch.node_specs(cfg)
+    assert _names(specs) == ["replay_node", "sim_node", "learner_node"]
+    assert specs[1].extra == []  # every slot
+    three = dataclasses.replace(cfg, ros=dataclasses.replace(cfg.ros, sim_processes=3))
+    specs = launch.node_specs(three)
+    assert _names(specs) == ["replay_node", "sim_node_0", "sim_node_1", "sim_node_2", "learner_node"]
+    assert [s.extra for s in specs[1:4]] == [
+        ["-p", "ros.first_slot:=0", "-p", "ros.num_slots:=3"],
+        ["-p", "ros.first_slot:=3", "-p", "ros.num_slots:=3"],
+        ["-p", "ros.first_slot:=6", "-p", "ros.num_slots:=2"],
+    ]
+
+
+def test_a_machine_runs_only_its_part_and_its_sims_are_named_by_their_slots(cfg):
+    specs = launch.node_specs(cfg, launch.parse_roles("sim"), [4, 5, 6, 7])
+    assert _names(specs) == ["sim_node_4_7"]
+    assert specs[0].extra == ["-p", "ros.first_slot:=4", "-p", "ros.num_slots:=4"]
+    two = dataclasses.replace(cfg, ros=dataclasses.replace(cfg.ros, sim_processes=2))
+    assert _names(launch.node_specs(two, ("sim",), [4, 5, 6, 7])) == ["sim_node_4_5", "sim_node_6_7"]
+    assert _names(launch.node_specs(cfg, launch.parse_roles("learner,replay_node"))) == ["replay_node", "learner_node"]
+    with pytest.raises(ValueError, match="one range A-B"):
+        launch.node_specs(cfg, ("sim",), [0, 1, 5])
+    for bad in ("sim,gpu", ""):
+        with pytest.raises(ValueError, match="subset of sim,replay,learner,discovery"):
+            launch.parse_roles(bad)
+
+
+def test_the_discovery_server_is_a_child_of_the_launcher_from_the_venv(cfg):
+    with pytest.raises(ValueError, match="--discovery-server"):
+        launch.node_specs(cfg, ("discovery", "replay"))
+    specs = launch.node_specs(cfg, launch.parse_roles("replay,discovery"), server="10.0.0.1:11811")
+    assert _names(specs) == ["discovery_server", "replay_node"]
+    argv = specs[0].argv
+    assert argv[0] == str(Path(sys.executable).parent / "fast-discovery-server")
+    assert argv[1:] == ["-i", "0", "-l", "10.0.0.1", "-p", "11811"]
+    assert str(Path(sys.prefix) / "lib") in specs[0].env["LD_LIBRARY_PATH"].split(":")
+
+
+def test_discovery_stays_local_unless_asked_and_a_wide_environment_is_refused():
+    base = rosenv.ros_environment({"PATH": "/bin"})
+    assert rosenv.discovery_environment(base, "local")[rosenv.DISCOVERY_VAR] == "LOCALHOST"
+    off = rosenv.ros_environment({"ROS_AUTOMATIC_DISCOVERY_RANGE": "OFF"})
+    assert rosenv.discovery_environment(off, "local")[rosenv.DISCOVERY_VAR] == "OFF"  # narrower: fine
+    for wide in (
+        {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SUBNET"},
+        {"ROS_AUTOMATIC_DISCOVERY_RANGE": "SYSTEM_DEFAULT"},
+        {"ROS_STATIC_PEERS": "10.0.0.2"},
+        {"ROS_DISCOVERY_SERVER": "10.0.0.1:11811"},
+    ):
+        with pytest.raises(ValueError, match="would widen DDS discovery"):
+            rosenv.discovery_environment(rosenv.ros_environment(wide), "local")
+    with pytest.raises(ValueError, match="would widen"):
+        rosenv.discovery_environment(base, "local", peers=["10.0.0.2"])
+
+
+def test_subnet_and_server_discovery_set_what_ros_and_fast_dds_read():
+    base = rosenv.ros_environment({"ROS_DISCOVERY_SERVER": "stale:1"})
+    env = rosenv.discovery_environment(base, "subnet", peers=["10.0.0.2", "10.0.0.3"])
+    assert env[rosenv.DISCOVERY_VAR] == "SUBNET" and env["ROS_STATIC_PEERS"] == "10.0.0.2;10.0.0.3"
+    assert "ROS_DISCOVERY_SERVER" not in env
+    assert rosenv.describe_discovery(env) == "ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET, ROS_STATIC_PEERS=10.0.0.2;10.0.0.3"
+    env = rosenv.discovery_environment(rosenv.ros_environment({}), "server", server="10.0.0.1")
+    assert env["ROS_DISCOVERY_SERVER"] == "10.0.0.1:11811" and env[rosenv.DISCOVERY_VAR] == "SUBNET"
+    assert rosenv.describe_discovery(env) == "discovery server 10.0.0.1:11811"
+    from_env = rosenv.ros_environment({"ROS_DISCOVERY_SERVER": "10.0.0.9:5000"})
+    assert rosenv.discovery_environment(from_env, "server")["ROS_DISCOVERY_SERVER"] == "10.0.0.9:5000"
+    for bad, why in (
+        (dict(mode="server"), "needs the server's address"),
+        (dict(mode="server", server="a:1;b:2"), "one discovery server"),
+        (dict(mode="server", server="h:99999"), "HOST\\[:PORT\\]"),
+        (dict(mode="server", server="h:1", peers=["x"]), "--peers goes with --discovery subnet"),
+        (dict(mode="subnet", server="h:1"), "--discovery-server goes with --discovery server"),
+        (dict(mode="wide"), "must be one of"),
+    ):
+        with pytest.raises(ValueError, match=why):
+            rosenv.discovery_environment(rosenv.ros_environment({}), **bad)
+
+
+def test_bad_roles_slots_and_discovery_are_one_line_and_exit_2(capsys, monkeypatch):
+    monkeypatch.delenv("ROS_AUTOMATIC_DISCOVERY_RANGE", raising=False)
+    monkeypatch.delenv("ROS_STATIC_PEERS", raising=False)
+    monkeypatch.delenv("ROS_DISCOVERY_SERVER", raising=False)
+    config = str(REPO / "config" / "test_corridor.yaml")
+    for argv, why in (
+        ([config, "--nodes", "sim,brain"], "--nodes takes"),
+        ([config, "--slots", "6-9"], "has 8 slots"),
+        ([config, "--nodes", "replay", "--slots", "0-3"], "add sim to --nodes"),
+        ([config, "--peers", "10.0.0.2"], "would widen"),
+        ([config, "--discovery", "server"], "needs the server's address"),
+    ):
+        assert launch.main(argv) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and why in err, err
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "SUBNET")
+    assert launch.main([config]) == 2
+    assert "pass --discovery subnet" in capsys.readouterr().err
