@@ -8,7 +8,11 @@ One ``ppod launch`` runs the whole time (``ros.preview_hz`` 10 in every phase, s
 difference is the view); the phases take turns on it, ``repeats`` rounds of ``--pages`` in order:
 
 * ``0``: nothing watches (no view process);
-* ``N``: ``ppod view --config CONFIG`` (default ``--camera auto``) and N headless Chromium pages on it.
+* ``N``: ``ppod view --config CONFIG`` (default ``--camera auto``) and N pages on it: headless
+  Chromium on this machine (``--client chromium``, the default), or (``--client remote``) N
+  WebSocket readers that take every message the page would get but decode and paint nothing,
+  which is what the training machine pays when the browsers run on other machines (the view
+  process and the sending).
 
 Each phase waits ``--settle`` s after its pages are connected and showing frames, then measures for
 ``--window`` s: training throughput is the learner's ``frames`` from ``/diagnostics`` (the
@@ -146,6 +150,10 @@ def _browser(tmp: Path, i: int):
     return webdriver.Chrome(service=service, options=opts)
 
 
+def _counts(page) -> dict[int, int]:
+    return page.tile_frames() if isinstance(page, RemotePage) else _tile_frames(page)
+
+
 def _tile_frames(drv) -> dict[int, int]:
     return {
         int(k): int(v)
@@ -154,6 +162,51 @@ def _tile_frames(drv) -> dict[int, int]:
             ".map(t => [t.dataset.slot, t.dataset.frames]))"
         ).items()
     }
+
+
+class RemotePage:
+    """A WebSocket reader in its own process (``--read-ws``): counts the frames of each tile."""
+
+    def __init__(self, url: str, tmp: Path, i: int):
+        self.counts = tmp / f"remote_{i}_{time.monotonic_ns()}.json"
+        ws = url.replace("http://", "ws://").rstrip("/") + "/ws"
+        cmd = [sys.executable, __file__, "--read-ws", ws, "--counts", str(self.counts)]
+        self.proc = Proc(cmd, {**os.environ}, tmp / f"{self.counts.stem}.log")
+
+    def tile_frames(self) -> dict[int, int]:
+        try:
+            return {int(k): v for k, v in json.loads(self.counts.read_text()).items()}
+        except (OSError, ValueError):
+            return {}
+
+    def quit(self) -> None:
+        self.proc.stop(grace=2.0)
+
+
+def read_ws(url: str, counts: Path) -> None:
+    """The remote page: read every message, count binary frames per slot, write the counts each second."""
+    import asyncio
+    import struct
+
+    import aiohttp
+
+    header = struct.Struct("<BHIiI")
+
+    async def run() -> None:
+        seen: dict[int, int] = {}
+        next_write = 0.0
+        async with aiohttp.ClientSession() as session, session.ws_connect(url, max_msg_size=0) as ws:
+            async for m in ws:
+                if m.type == aiohttp.WSMsgType.BINARY and len(m.data) >= header.size:
+                    slot = header.unpack_from(m.data)[1]
+                    seen[slot] = seen.get(slot, 0) + 1
+                if time.monotonic() >= next_write:
+                    next_write = time.monotonic() + 1.0
+                    tmp = counts.with_suffix(".tmp")
+                    tmp.write_text(json.dumps(seen))
+                    tmp.replace(counts)
+
+    asyncio.run(run())
 
 
 def phase(args, frames: Frames, env: dict, tmp: Path, pages: int, tag: str) -> dict:
@@ -169,28 +222,31 @@ def phase(args, frames: Frames, env: dict, tmp: Path, pages: int, tag: str) -> d
             )
             url = view.wait_for(r"serving (http://\S+/)", 120).group(1)
             for i in range(pages):
+                if args.client == "remote":
+                    drivers.append(RemotePage(url, tmp, i))
+                    continue
                 d = _browser(tmp, i)
                 d.get(url)
                 drivers.append(d)
             deadline = time.monotonic() + 120
             while time.monotonic() < deadline:  # every page shows frames in every slot
                 frames.spin(1.0)
-                counts = [_tile_frames(d) for d in drivers]
+                counts = [_counts(d) for d in drivers]
                 if all(len(c) >= args.slots and min(c.values()) > 0 for c in counts):
                     break
             else:
                 raise RuntimeError(f"the pages show no frames: {counts}")
         frames.spin(args.settle)
-        before = _tile_frames(drivers[0]) if drivers else {}
+        before = _counts(drivers[0]) if drivers else {}
         cpu0 = _cpu_s(view.p.pid) if view is not None else 0.0
         t0 = time.monotonic()
         frames.spin(args.window)
         t1 = time.monotonic()
         cpu1 = _cpu_s(view.p.pid) if view is not None else 0.0
-        after = _tile_frames(drivers[0]) if drivers else {}
+        after = _counts(drivers[0]) if drivers else {}
         tile_hz = {k: (after.get(k, 0) - before.get(k, 0)) / (t1 - t0) for k in after}
         fps = frames.rate(t0, t1)
-        out = {"pages": pages, "fps": fps, "window_s": round(t1 - t0, 1)}
+        out = {"pages": pages, "client": args.client if pages else None, "fps": fps, "window_s": round(t1 - t0, 1)}
         if view is not None:
             out["view_cpu_pct"] = round(100 * (cpu1 - cpu0) / (t1 - t0), 1)  # of one core
         if tile_hz:
@@ -216,8 +272,21 @@ def main() -> int:
     ap.add_argument("--warmup", type=float, default=30.0, help="seconds of training before the first phase")
     ap.add_argument("--domain-id", type=int, default=143)
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="GROUP.KEY=VALUE")
-    ap.add_argument("--out", default=str(REPO / "bench" / "results" / "view_overhead.json"))
+    ap.add_argument(
+        "--client",
+        choices=("chromium", "remote"),
+        default="chromium",
+        help="pages: headless Chromium here, or readers standing in for browsers on other machines",
+    )
+    ap.add_argument("--out", default=None, help="default: bench/results/view_overhead[_remote].json")
+    ap.add_argument("--read-ws", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--counts", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.read_ws:
+        read_ws(args.read_ws, Path(args.counts))
+        return 0
+    suffix = "" if args.client == "chromium" else "_remote"
+    args.out = args.out or str(REPO / "bench" / "results" / f"view_overhead{suffix}.json")
     from ppod_ros.core.config import load_config
 
     args.slots = load_config(args.config, args.overrides).num_envs
@@ -260,6 +329,7 @@ def main() -> int:
             }
     report = {
         "config": args.config,
+        "client": args.client,
         "slots": args.slots,
         "overrides": sets,
         "window_s": args.window,
