@@ -122,3 +122,39 @@ def test_make_demos_raises_when_impossible():
 
     with pytest.raises(RuntimeError, match="only 0 of 1"):
         make_demos("ppod_ros/Corridor-v0", wrong, n=1, max_tries=3)
+
+
+def test_the_human_like_demonstrator_acts_late_and_lapses():
+    from ppod_ros.envs.scripted import HumanLike
+
+    calls = []
+
+    def controller(env, obs):
+        calls.append(float(obs[0]))
+        return int(obs[0]) % 4
+
+    late = HumanLike(controller, delay=2, lapse=0.0)
+    assert [late(None, np.array([t])) for t in range(5)] == [0, 0, 0, 1, 2]  # it sees t - 2 (t = 0 at first)
+    late.reset()
+    assert late(None, np.array([7.0])) == 3 and calls[-1] == 7.0  # a new episode forgets the old one
+    always = HumanLike(controller, delay=0, lapse=1.0, lapse_steps=3, seed=1)
+    n = len(calls)
+    out = [always(None, np.array([t])) for t in range(6)]
+    assert len(calls) == n and set(out) <= {0}  # lapses all the time: never asks the controller
+    with pytest.raises(ValueError, match="delay >= 0"):
+        HumanLike(controller, delay=-1)
+
+
+def test_human_like_lunar_lander_demos_are_successes_and_reproducible(tmp_path):
+    from ppod_ros.io.bags import read_episode
+    from ppod_ros.tools.demos import main, make_scripted_demos
+
+    a = make_scripted_demos("sparse_lunar_lander", 2, tmp_path / "a", log=lambda s: None, demonstrator="human")
+    b = make_scripted_demos("sparse_lunar_lander", 2, tmp_path / "b", log=lambda s: None, demonstrator="human")
+    for pa, pb in zip(a, b):
+        ea, eb = read_episode(pa, expect_task="sparse_lunar_lander"), read_episode(pb)
+        assert ea.success and ea.meta["source"] == "human_like"
+        np.testing.assert_array_equal(ea.actions, eb.actions)
+    scripted = make_scripted_demos("sparse_lunar_lander", 2, tmp_path / "c", log=lambda s: None)
+    assert not np.array_equal(read_episode(scripted[0]).actions, read_episode(a[0]).actions)
+    assert main(["make", "corridor", "--demonstrator", "human", "--out", str(tmp_path / "d")]) == 2

@@ -7,6 +7,8 @@ A controller is a callable ``controller(env, obs) -> action``; it may read privi
 * :func:`reacher_ik`             -- analytic 2-link inverse kinematics + PD on the joint angles.
 * :func:`corridor_solver`        -- the Corridor's correct action (privileged layout).
 * :func:`memory_cue_solver`      -- MemoryCue's cue, answered at the query step (privileged).
+* :class:`HumanLike`             -- a deliberately imperfect demonstrator around a controller:
+  reaction delay and lapses (``ppod demos make sparse_lunar_lander --demonstrator human``).
 * :func:`record_episode`         -- run one episode, return an :class:`~ppod_ros.core.episode.Episode`.
 * :func:`make_demos`             -- ``n`` successful episodes of an env id.
 * :data:`CONTROLLERS`            -- env id -> its controller.
@@ -19,6 +21,8 @@ Success over seeds 0..49 (``python -m ppod_ros.envs.scripted`` re-measures it):
 * reacher_ik on SparseReacher: 50/50; first within 1 cm after median 19 steps (max 49), mean
   return 114.6 of at most 150.
 * corridor_solver on Corridor: 50/50 (from every start cell); memory_cue_solver: 50/50.
+* ``HumanLike(lunar_lander_heuristic)`` (2-step delay, 10 % lapses of 3 steps) on SparseLunarLander:
+  34/100 successes over seeds 0..99 (``bench/demo_quality.py``; the heuristic: 85/100).
 """
 
 from __future__ import annotations
@@ -117,6 +121,62 @@ CONTROLLERS: dict[str, Controller] = {
 
 
 # -- recording ----------------------------------------------------------------------------------
+class HumanLike:
+    """``controller`` as a person would run it: late and with lapses, so that imitation does not get
+    an unrealistically perfect teacher.
+
+    * **Reaction delay**: it acts on the observation of ``delay`` steps ago (LunarLander runs at 50
+      steps per second: 2 steps are 40 ms, about as late as the heuristic's tight loop survives).
+    * **Lapses**: at each step, with probability ``lapse``, it stops paying attention for
+      ``lapse_steps`` steps: half of the time it keeps pressing what it pressed, else it lets go
+      (action 0, no engine).
+
+    Stateful: :func:`record_episode` calls :meth:`reset` at every episode start. ``seed`` makes the
+    lapses reproducible."""
+
+    def __init__(self, controller: Controller, delay: int = 2, lapse: float = 0.1, lapse_steps: int = 3, seed: int = 0):
+        if delay < 0 or not 0.0 <= lapse <= 1.0 or lapse_steps < 1:
+            raise ValueError(
+                f"HumanLike: delay >= 0, 0 <= lapse <= 1, lapse_steps >= 1; got {delay}, {lapse}, {lapse_steps}"
+            )
+        self.controller, self.delay, self.lapse, self.lapse_steps = (
+            controller,
+            int(delay),
+            float(lapse),
+            int(lapse_steps),
+        )
+        self.rng = np.random.default_rng(seed)
+        self.reset()
+
+    def reset(self) -> None:
+        self.seen: list[np.ndarray] = []
+        self.lapsed = 0
+        self.held: object = 0
+        self.last: object = 0
+
+    def __call__(self, env: gym.Env, obs: np.ndarray):
+        self.seen.append(np.array(obs, copy=True))
+        if len(self.seen) > self.delay + 1:
+            self.seen.pop(0)
+        if self.lapsed > 0:
+            self.lapsed -= 1
+            return self.held
+        if self.rng.random() < self.lapse:
+            self.lapsed = self.lapse_steps - 1
+            self.held = self.last if self.rng.random() < 0.5 else 0
+            return self.held
+        self.last = self.controller(env, self.seen[0])  # the oldest kept: ``delay`` steps ago
+        return self.last
+
+
+def lunar_lander_human(seed: int = 0) -> HumanLike:
+    """The human-like demonstrator of sparse LunarLander (:data:`HUMAN_LIKE`'s settings)."""
+    return HumanLike(lunar_lander_heuristic, seed=seed, **HUMAN_LIKE)
+
+
+HUMAN_LIKE = {"delay": 2, "lapse": 0.1, "lapse_steps": 3}
+
+
 def _action_row(action) -> np.ndarray:
     return np.atleast_1d(np.asarray(action, dtype=np.float64)).reshape(-1)
 
@@ -139,6 +199,9 @@ def record_episode(
     last step's ``info["is_success"]`` (falling back to ``return > 0`` if an env does not set it).
     """
     obs, _ = env.reset(seed=int(seed), options=reset_options)
+    reset = getattr(controller, "reset", None)
+    if callable(reset):  # a stateful demonstrator (HumanLike) starts each episode afresh
+        reset()
     observations = [np.asarray(obs).copy()]
     actions, rewards, terms, truncs = [], [], [], []
     info: dict = {}

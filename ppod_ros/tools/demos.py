@@ -2,6 +2,7 @@
 
     ppod demos make sparse_lunar_lander            # 10 scripted demos -> ppod_ros/data/demos/sparse_lunar_lander
     ppod demos make sparse_reacher --n 10 --out DIR
+    ppod demos make sparse_lunar_lander --demonstrator human   # -> .../sparse_lunar_lander_human
     ppod demos make one_box_easy_mini              # arena demos come from the scripted tele-operator
     ppod demos info DIR_OR_BAG                     # one line per episode: length, return, success, task
     ppod demos check DIR_OR_BAG [--task NAME]      # exit 1 if any bag is invalid (names file and problem)
@@ -36,8 +37,12 @@ def default_dir(task: str) -> Path:
     return DATA_DIR / task
 
 
+# task -> the human-like demonstrator's factory in ppod_ros.envs.scripted (``--demonstrator human``)
+HUMAN_LIKE = {"sparse_lunar_lander": "lunar_lander_human"}
+
+
 def make_scripted_demos(
-    task: str, n: int | None = None, out: Path | None = None, seed: int = 0, log=print
+    task: str, n: int | None = None, out: Path | None = None, seed: int = 0, log=print, demonstrator: str = "scripted"
 ) -> list[Path]:
     import ppod_ros.envs  # noqa: F401
     from ppod_ros.envs import scripted
@@ -45,12 +50,20 @@ def make_scripted_demos(
 
     env_id, ctrl_name, n_default, reset_options = SCRIPTED[task]
     n = n_default if n is None else n
-    out = default_dir(task) if out is None else Path(out)
+    controller = getattr(scripted, ctrl_name)
+    if demonstrator == "human":
+        if task not in HUMAN_LIKE:
+            raise ValueError(f"no human-like demonstrator for {task} (there is one for {', '.join(HUMAN_LIKE)})")
+        controller = getattr(scripted, HUMAN_LIKE[task])(seed=seed)
+    out = (default_dir(task + ("_human" if demonstrator == "human" else ""))) if out is None else Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    episodes = scripted.make_demos(env_id, getattr(scripted, ctrl_name), n, seed, reset_options=reset_options)
+    # a human-like demonstrator fails often: try enough seeds for n successes
+    tries = None if demonstrator != "human" else 20 * n + 20
+    episodes = scripted.make_demos(env_id, controller, n, seed, max_tries=tries, reset_options=reset_options)
     paths = []
     for i, ep in enumerate(episodes):
         ep.meta["task"] = task
+        ep.meta["source"] = "human_like" if demonstrator == "human" else "scripted"
         p = out / f"demo_{i:03d}.mcap"
         write_episode(p, ep)
         paths.append(p)
@@ -78,6 +91,12 @@ def main(argv: list[str] | None = None) -> int:
     mk.add_argument("--n", type=int, help="number of successful demos (default: the task's)")
     mk.add_argument("--out", type=Path, help="output folder (default: ppod_ros/data/demos/TASK)")
     mk.add_argument("--seed", type=int, default=0)
+    mk.add_argument(
+        "--demonstrator",
+        choices=("scripted", "human"),
+        default="scripted",
+        help="human: a deliberately imperfect one (reaction delay, lapses), into TASK_human",
+    )
     for name, helptext in (
         ("info", "list the episodes in a folder or bag"),
         ("check", "validate bags; exit 1 on any invalid one"),
@@ -96,7 +115,11 @@ def main(argv: list[str] | None = None) -> int:
         return record_main(args)
     if args.cmd == "make":
         if args.task in SCRIPTED:
-            make_scripted_demos(args.task, args.n, args.out, args.seed)
+            try:
+                make_scripted_demos(args.task, args.n, args.out, args.seed, demonstrator=args.demonstrator)
+            except ValueError as exc:
+                print(f"ppod demos: {exc}", file=sys.stderr)
+                return 2
             return 0
         base = args.task[:-5] if args.task.endswith("_mini") else args.task
         if base in ARENA_TASKS:
