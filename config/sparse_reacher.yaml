@@ -32,3 +32,7 @@
       dv_capacity: 50
       dr_capacity: 51
       alpha: 10.0
+      # A success is a real reach: return > 10, e.g. 10 steps held at the target's centre. With the
+      # default 0, an untrained policy brushing the target (about 20 % of its episodes) counts, and
+      # such flails fill D_R within 0.1 M frames and are replayed back (README, sparse Reacher).
+      success_threshold: 10.0
