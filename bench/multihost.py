@@ -130,6 +130,9 @@ def run_layout(layout: str, config: str, num_envs: int, frames: int, tmp: Path, 
             while p.poll() is None and time.perf_counter() - t0 < timeout:
                 meter.sample(_descendants(p.pid))
                 time.sleep(1.0)
+            if p.poll() is None:  # timed out: stop the stack (the launcher stops its nodes)
+                p.terminate()
+                p.wait(60)
         if p.returncode != 0:
             raise SystemExit(f"{layout} failed; its log: {tmp / f'{layout}.log'}")
         return _finish(run_dir, meter, la, time.perf_counter() - t0)

@@ -13,6 +13,7 @@ import os
 import socket
 import sys
 import time
+import uuid
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Twist
@@ -88,7 +89,7 @@ class SimNode(Node):
         self._announce = {
             "slots": format_slots(lives),
             "slots_in": f"{self.get_namespace().rstrip('/')}/{p}",  # stacks in other namespaces are not ours
-            "instance": f"{socket.gethostname()}:{os.getpid()}",
+            "instance": f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}",  # a pid may repeat
         }
         self.get_logger().info(
             f"{cfg.env_id}: slots {first}..{first + num - 1} in namespaces {self.get_namespace().rstrip('/')}/{p}<k>, "

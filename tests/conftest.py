@@ -57,6 +57,14 @@ def ros_env(ros_domain, monkeypatch):
     monkeypatch.setenv("ROS_DOMAIN_ID", str(ros_domain))
     if not os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE"):
         monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    # tests stay on this machine whatever the shell exports (the multi-host test widens discovery
+    # only inside its own network namespaces)
+    for var in ("ROS_STATIC_PEERS", "ROS_DISCOVERY_SERVER"):
+        env.pop(var, None)
+        monkeypatch.delenv(var, raising=False)
+    if env["ROS_AUTOMATIC_DISCOVERY_RANGE"].upper() not in ("LOCALHOST", "OFF"):
+        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+        monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     yield env
     cleanup_shm(before)
 
@@ -87,17 +95,19 @@ class NodeProc:
             self._log.flush()
         return self.log_path.read_text(errors="replace")
 
-    def wait_for_output(self, text: str, timeout: float) -> str:
+    def wait_for_output(self, text: str, timeout: float, since: int = 0) -> str:
+        """Wait until ``text`` is in the output (from character ``since`` on: what came after a mark,
+        e.g. ``len(proc.output())`` taken before an event); returns the whole output."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
             out = self.output()
-            if text in out:
+            if text in out[since:]:
                 return out
             if self.proc.poll() is not None:
                 break
             time.sleep(0.1)
         out = self.output()
-        if text not in out:
+        if text not in out[since:]:
             raise AssertionError(
                 f"'{text}' not in the output of {' '.join(self.cmd[:4])} within {timeout} s "
                 f"(exit code {self.proc.poll()}):\n{out[-4000:]}"

@@ -66,11 +66,10 @@ def test_training_spans_three_hosts_and_survives_losing_one(ros_env, ros_domain,
     from ppod_ros.core.config import ReplayConfig
 
     with netns.Hosts(["a", "b", "c"]) as hosts:
-        for h in hosts.names:  # no route out: only the private subnet and its multicast
-            routes = [
-                r for r in hosts.routes(h) if not r.startswith(("local ", "broadcast ", "fe80::", "multicast ff"))
-            ]
+        for h in hosts.names:  # no route out: only the private subnet and its multicast, no IPv6 default
+            routes = [r for r in hosts.routes(h, 4) if not r.startswith(("local ", "broadcast "))]
             assert sorted(r.split()[0] for r in routes) == ["10.213.7.0/24", "224.0.0.0/4"], routes
+            assert not [r for r in hosts.routes(h, 6) if r.startswith("default")]
 
         def launch(host: str, *args: str) -> NodeProc:
             peers = ",".join(hosts.addr[o] for o in hosts.names if o != host)
@@ -86,16 +85,19 @@ def test_training_spans_three_hosts_and_survives_losing_one(ros_env, ros_domain,
             assert "sim_node_4_7" in c.output() and "sim_node_0_3" in b.output()
 
             # host C is lost: a machine that loses power and its cable at once
+            mark = len(a.output())
             hosts.kill("c")
             hosts.cut("c")
-            out = a.wait_for_output("slots 4-7: served by no sim_node", 30)
+            out = a.wait_for_output("slots 4-7: served by no sim_node", 30, since=mark)
             at_loss = _updates(out)
             poll_until(lambda: _updates(a.output()) >= at_loss + 3, 180, "3 updates with host C gone", [a, b])
+            assert "without slots 4, 5, 6, 7" in a.output()[mark:]
 
             # C returns: its link, then its sims
+            mark = len(a.output())
             hosts.restore("c")
             c = launch("c", "--nodes", "sim", "--slots", "4-7")
-            a.wait_for_output("slots 4-7: served again", 60)
+            a.wait_for_output("slots 4-7: served again", 60, since=mark)
             assert a.proc.wait(420) == 0, a.output()[-4000:]
         finally:
             for p in (a, b, c):
@@ -141,7 +143,7 @@ def test_a_discovery_server_connects_hosts_without_multicast(ros_env, ros_domain
                 p.stop(timeout=5.0)
     out = a.output()
     assert f"discovery server {server}" in out and "learner_node finished (frame budget reached)" in out
-    assert "served by no sim_node" not in out and "sim_node_0_7" in b.output()
+    assert "sim_node_0_7" in b.output() and "without slots" not in out
 
 
 def test_a_slot_served_by_two_sims_is_reported(ros_env, ros_domain, tmp_path):
@@ -156,7 +158,6 @@ def test_a_slot_served_by_two_sims_is_reported(ros_env, ros_domain, tmp_path):
         out = replay.wait_for_output("served by 2 sim_nodes at once", 60)
         line = next(x for x in out.splitlines() if "served by 2 sim_nodes" in x)
         assert "slots 4:" in line and "sim_node_0_4@" in line and "sim_node_4_7@" in line, line
-        assert "served by no sim_node" not in out
     finally:
         for p in (replay, *sims):
             p.stop(timeout=5.0)

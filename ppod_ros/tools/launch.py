@@ -322,7 +322,7 @@ def node_specs(
     if "discovery" in roles:
         if not server:
             raise ValueError(
-                "--nodes discovery runs the discovery server: give its address, --discovery-server HOST:PORT"
+                "--nodes discovery runs the discovery server: use --discovery server --discovery-server HOST:PORT"
             )
         host, _, port = server.rpartition(":")
         exe = Path(python or sys.executable).parent / "fast-discovery-server"

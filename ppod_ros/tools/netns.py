@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import atexit
 import os
+import secrets
 import shutil
 import signal
 import subprocess
@@ -54,10 +55,19 @@ def unavailable() -> str | None:
     if shutil.which("ip") is None:
         return "needs `ip` from iproute2: apt-get install iproute2"
     probe = f"{PREFIX}{os.getpid()}_probe"
-    res = subprocess.run(["ip", "netns", "add", probe], capture_output=True, text=True)
-    if res.returncode != 0:
-        return f"cannot create network namespaces here (`ip netns add`: {res.stderr.strip()})"
-    subprocess.run(["ip", "netns", "del", probe], capture_output=True)
+    steps = (
+        ["ip", "netns", "add", probe],
+        ["ip", "-n", probe, "link", "add", "p0", "type", "veth", "peer", "name", "p1"],
+        ["ip", "-n", probe, "link", "add", "br0", "type", "bridge"],
+        ["ip", "netns", "exec", probe, "true"],
+    )
+    try:
+        for cmd in steps:  # everything Hosts does, once
+            res = subprocess.run(cmd, capture_output=True, text=True)
+            if res.returncode != 0:
+                return f"cannot make network namespaces here (`{' '.join(cmd[:4])}`: {res.stderr.strip()})"
+    finally:
+        subprocess.run(["ip", "netns", "del", probe], capture_output=True)
     return None
 
 
@@ -72,13 +82,17 @@ def _pids_in(ns: str) -> list[int]:
 
 
 def _kill_all(ns: str, timeout: float = 5.0) -> None:
-    for pid in _pids_in(ns):
-        try:
-            os.kill(pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
+    """SIGKILL every process in ``ns`` until none is left (one forked meanwhile is killed too)."""
     deadline = time.monotonic() + timeout
-    while _pids_in(ns) and time.monotonic() < deadline:
+    while time.monotonic() < deadline:
+        pids = _pids_in(ns)
+        if not pids:
+            return
+        for pid in pids:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
         time.sleep(0.05)
 
 
@@ -103,7 +117,7 @@ class Hosts:
         if not 0 <= net <= 255:
             raise ValueError(f"net must be 0..255, got {net}")
         self.names = list(names)
-        self.prefix = f"{PREFIX}{os.getpid()}_"
+        self.prefix = f"{PREFIX}{os.getpid()}_{secrets.token_hex(3)}_"  # a reused pid cannot collide
         self.bridge_ns = self.prefix + "br"
         self.addr = {h: f"10.213.{net}.{i + 1}" for i, h in enumerate(self.names)}
         self.procs: list[subprocess.Popen] = []
@@ -197,5 +211,7 @@ class Hosts:
         _ip("route", "replace", "224.0.0.0/4", "dev", "eth0", ns=self.ns(host))
         _ip("link", "set", f"p{i}", "up", ns=self.bridge_ns)
 
-    def routes(self, host: str) -> list[str]:
-        return [line for line in _ip("route", "show", "table", "all", ns=self.ns(host)).stdout.splitlines() if line]
+    def routes(self, host: str, family: int = 4) -> list[str]:
+        """``host``'s routes of IPv``family`` (4 or 6), every table."""
+        out = _ip(f"-{family}", "route", "show", "table", "all", ns=self.ns(host)).stdout
+        return [line for line in out.splitlines() if line]

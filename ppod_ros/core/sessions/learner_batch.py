@@ -22,7 +22,8 @@ A lost source. The update runs once every slot has its ``num_steps`` rows, so a 
 died (a sim machine that lost power) would hold it, and every other slot with it, forever.
 :meth:`BatchSession.tick` lets the learner update without the slots that have sent nothing for
 ``update_timeout`` seconds while others are held (:meth:`ppod_ros.algo.learner.Learner.update_without`);
-they rejoin with their next step.
+they rejoin with their next step. Silence counts from the session's start for a slot never heard,
+so a machine that has not come up yet does not hold the first updates either.
 
 Also: a step older than the slot's last one in the same episode is stale (a late re-publish) and
 dropped; a second step for a slot that already has one waiting forces the earlier one to be answered
@@ -240,6 +241,8 @@ class BatchSession:
                 self._last_in[k] = previous[k]
                 self._done_slots.discard(k)
         self._publish(answers)  # may include held slots released by an update
+        if self.update_timeout > 0 and held:  # the others lost long ago: no need to wait for the timer
+            self.tick(now)
 
     def _publish(self, answers: dict[int, ActionMsg]) -> None:
         for k, a in answers.items():

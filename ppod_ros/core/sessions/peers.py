@@ -90,7 +90,7 @@ class SlotCoverage:
     """Which simulator *instances* serve each slot, from what they announce every period.
 
     Every ``sim_node`` says on ``/diagnostics`` which slots it serves and who it is (``instance``:
-    host and pid, unique across the machines of a run, unlike node names). The replay node feeds
+    host, pid and a random token: unique across the machines of a run, unlike node names). The replay node feeds
     those announcements here and reports, per slot, when it is served by no simulator or by more
     than one, which with sims on several machines (``ppod launch --nodes sim --slots A-B``) is
     a mistake in the slot ranges: the learner would get two streams for one slot.
