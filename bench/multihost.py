@@ -219,7 +219,7 @@ def latency(shape: list[int], count: int, tmp: Path) -> dict:
     import subprocess
 
     env = ros_environment(domain_id=DOMAIN_ID)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"  # only for processes in the namespaces made below
     me = [sys.executable, str(Path(__file__).resolve())]
     out = {}
     with netns.Hosts(["a", "b"]) as hosts:

@@ -22,7 +22,7 @@ from std_msgs.msg import Float64MultiArray
 
 from ppod_ros.algo.replay import BackgroundSaver
 from ppod_ros.core.protocol import StepMsg
-from ppod_ros.core.sessions.peers import PeerWatch, SlotCoverage, parse_slots
+from ppod_ros.core.sessions.peers import PeerWatch, SlotCoverage
 from ppod_ros.core.sessions.replay_slots import ReplaySession
 from ppod_ros.experiment import build
 from ppod_ros.ros import codecs as rc
@@ -139,13 +139,7 @@ class ReplayNode(Node):
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         now = time.monotonic()
         for st in msg.status:
-            values = {kv.key: kv.value for kv in st.values}
-            if "instance" in values and "slots" in values and values.get("slots_in") == self._slots_in:
-                try:
-                    slots = parse_slots(values["slots"]) if values["slots"] else []
-                except ValueError:
-                    continue
-                self.coverage.announce(values["instance"], st.name.removeprefix("ppod/"), slots, now)
+            self.coverage.announce_status(st.name, {kv.key: kv.value for kv in st.values}, self._slots_in, now)
 
     def _tick(self) -> None:
         now = time.monotonic()

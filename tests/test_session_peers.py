@@ -96,3 +96,14 @@ def test_two_live_sims_on_one_slot_are_reported_but_a_respawn_is_not():
     assert cov.stats(3.0)["slots/served_twice"] == "2"
     _announce_every(cov, 1.0, 6.0, [("b:11", "sim_node_0_2", [0, 1]), ("c:12", "sim_node_2_3", [2, 3])], start=4.0)
     assert cov.changes(6.0) == [("info", "slots 2: served by one sim_node again")]
+
+
+def test_only_announcements_of_this_stack_count():
+    cov = SlotCoverage(4, stale_after=3.0, grace=0.0, now=0.0)
+    ann = {"instance": "b:1:x", "slots": "0-3", "slots_in": "/env"}
+    cov.announce_status("ppod/sim_node", {**ann, "slots_in": "/robot2/env"}, "/env", 0.0)  # another stack
+    cov.announce_status("ppod/learner_node", {"fps": "3"}, "/env", 0.0)  # not an announcement
+    cov.announce_status("ppod/sim_node", {**ann, "instance": "c:2:y", "slots": "0-x"}, "/env", 0.0)  # malformed
+    assert cov.problems(0.0)[0] == [0, 1, 2, 3]
+    cov.announce_status("ppod/sim_node", ann, "/env", 0.5)
+    assert cov.problems(0.5) == ([], {}) and cov.servers(0.5)[0] == ["sim_node@b:1:x"]

@@ -119,6 +119,18 @@ class SlotCoverage:
             inst = self._inst[instance] = _Instance(name, s, now)
         inst.name, inst.slots, inst.last = name, s, now
 
+    def announce_status(self, name: str, values: dict[str, str], scope: str, now: float) -> None:
+        """One ``/diagnostics`` status (``ppod/<node>``, its key/value strings): an announcement if it
+        carries ``instance`` and ``slots`` for this ``scope`` (``slots_in``, the namespace and slot
+        prefix), else ignored, as is a malformed slot list."""
+        if "instance" not in values or "slots" not in values or values.get("slots_in") != scope:
+            return
+        try:
+            slots = parse_slots(values["slots"]) if values["slots"] else []
+        except ValueError:
+            return
+        self.announce(values["instance"], name.removeprefix("ppod/"), slots, now)
+
     def servers(self, now: float) -> dict[int, list[str]]:
         """Per slot, the names (``name@instance``) of the live instances serving it."""
         for key in [k for k, i in self._inst.items() if now - i.last > self.stale_after]:
