@@ -155,6 +155,7 @@ def summarise(out: Path, task: str, methods, seeds) -> dict:
 
     summary: dict = {"task": task, "machine": f"{platform.machine()}, {os.cpu_count()} cores", "methods": {}}
     fig, ax = plt.subplots(figsize=(7, 4.2))
+    plotted = 0
     for m in methods:
         runs = [json.loads(p.read_text()) for s in seeds if (p := out / f"{m}_s{s}.json").exists()]
         if not runs:
@@ -198,15 +199,18 @@ def summarise(out: Path, task: str, methods, seeds) -> dict:
                 for r in runs
             ]
         )
-        (line,) = ax.plot(grid, curves.mean(0), label=f"{m} ({len(runs)} seeds)")
+        (line,) = ax.plot(grid, curves.mean(0), label=f"{m} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
+        plotted += 1
         ax.fill_between(grid, curves.min(0), curves.max(0), alpha=0.2, color=line.get_color())
     ax.set_xlabel("learner frames")
     ax.set_ylabel("success (last 100 live episodes)")
     ax.set_title(task)
     ax.set_ylim(-0.02, 1.02)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(out / "success.png", dpi=110)
+    if plotted:  # BC alone has no training curve: no plot until a method with one has run
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(out / "success.png", dpi=110)
+    plt.close(fig)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
 
