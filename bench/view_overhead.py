@@ -17,7 +17,8 @@ difference is the view); the phases take turns on it, ``repeats`` rounds of ``--
 Each phase waits ``--settle`` s after its pages are connected and showing frames, then measures for
 ``--window`` s: training throughput is the learner's ``frames`` from ``/diagnostics`` (the
 transitions it trained on) over wall-clock time; with pages open, each tile's frame rate in the
-first page (its ``data-frames`` over the window) and the CPU use of the view process. Results are printed and saved to
+first page (its ``data-frames`` over the window), the CPU use of the view process and of the pages
+(each browser with its renderer processes, or each reader). Results are printed and saved to
 ``bench/results/view_overhead.json`` with the load average before and after. A phase's frames/s is
 compared with the mean of the no-view phases; the rounds interleave so that a drift of the run
 (longer episodes, a growing D_V) is shared by all conditions.
@@ -131,6 +132,33 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _tree_cpu_s(pid: int) -> float:
+    """CPU seconds of a process and every live descendant (a browser's renderer and GPU processes)."""
+    parent: dict[int, int] = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                parent[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+    tree, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        tree.add(p)
+        todo.extend(c for c, pp in parent.items() if pp == p and c not in tree)
+    total = 0.0
+    for p in tree:
+        try:
+            total += _cpu_s(p)
+        except (OSError, ValueError, IndexError):
+            continue  # it exited meanwhile
+    return total
+
+
+def _page_pid(page) -> int:
+    return page.proc.p.pid if isinstance(page, RemotePage) else page.service.process.pid
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -239,16 +267,19 @@ def phase(args, frames: Frames, env: dict, tmp: Path, pages: int, tag: str) -> d
         frames.spin(args.settle)
         before = _counts(drivers[0]) if drivers else {}
         cpu0 = _cpu_s(view.p.pid) if view is not None else 0.0
+        page_cpu0 = sum(_tree_cpu_s(_page_pid(d)) for d in drivers)
         t0 = time.monotonic()
         frames.spin(args.window)
         t1 = time.monotonic()
         cpu1 = _cpu_s(view.p.pid) if view is not None else 0.0
+        page_cpu1 = sum(_tree_cpu_s(_page_pid(d)) for d in drivers)
         after = _counts(drivers[0]) if drivers else {}
         tile_hz = {k: (after.get(k, 0) - before.get(k, 0)) / (t1 - t0) for k in after}
         fps = frames.rate(t0, t1)
         out = {"pages": pages, "client": args.client if pages else None, "fps": fps, "window_s": round(t1 - t0, 1)}
         if view is not None:
             out["view_cpu_pct"] = round(100 * (cpu1 - cpu0) / (t1 - t0), 1)  # of one core
+            out["pages_cpu_pct"] = round(100 * (page_cpu1 - page_cpu0) / (t1 - t0), 1)  # all pages, of one core
         if tile_hz:
             out["tile_hz_min"] = round(min(tile_hz.values()), 2)
             out["tile_hz_mean"] = round(sum(tile_hz.values()) / len(tile_hz), 2)
@@ -327,6 +358,10 @@ def main() -> int:
                 if pages
                 else None,
             }
+            for key in ("view_cpu_pct", "pages_cpu_pct"):
+                cpu = [x[key] for x in results if x["pages"] == pages and key in x]
+                if cpu:
+                    summary[str(pages)][key] = round(sum(cpu) / len(cpu), 1)
     report = {
         "config": args.config,
         "client": args.client,

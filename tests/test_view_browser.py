@@ -291,6 +291,6 @@ def test_a_vector_task_gets_a_state_plot(node_procs, ros_node, ros_domain, brows
     browser.get(url)
     poll_until(lambda: _frames(browser, 0) >= 2, 60, "state plots in env0's tile (re-sent s_0)", [sim, view])
     t = _tile(browser, 0)
-    assert t.find_element(By.TAG_NAME, "canvas").is_displayed()
-    assert not t.find_element(By.TAG_NAME, "img").is_displayed()
+    assert t.find_element(By.CSS_SELECTOR, "canvas.states").is_displayed()
+    assert not t.find_element(By.CSS_SELECTOR, "canvas.cam").is_displayed()
     assert t.find_element(By.CSS_SELECTOR, ".ep").text == f"ep {answer.message} · t 0"

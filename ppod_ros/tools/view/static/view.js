@@ -68,12 +68,12 @@
     el.dataset.slot = slot;
     el.dataset.frames = "0";
     el.innerHTML =
-      `<img alt="slot ${slot}"><canvas width="150" height="150" hidden></canvas>` +
+      `<canvas class="cam" width="64" height="64" hidden></canvas><canvas class="states" width="150" height="150" hidden></canvas>` +
       `<div class="cap"><b>${view.prefix || "env"}${slot}</b><span class="badge" data-source="">—</span>` +
       `<span class="hz"></span></div><div class="ep"></div>`;
     el.addEventListener("click", () => select(slot));
-    t = { el, img: el.querySelector("img"), canvas: el.querySelector("canvas"), badge: el.querySelector(".badge"),
-          ep: el.querySelector(".ep"), hz: el.querySelector(".hz"), url: null, frames: 0 };
+    t = { el, cam: el.querySelector("canvas.cam"), canvas: el.querySelector("canvas.states"), badge: el.querySelector(".badge"),
+          ep: el.querySelector(".ep"), hz: el.querySelector(".hz"), frames: 0, want: -1, pending: null };
     tiles.set(slot, t);
     const all = [...tiles.keys()].sort((a, b) => a - b);
     const after = all.indexOf(slot) + 1 < all.length ? tiles.get(all[all.indexOf(slot) + 1]).el : null;
@@ -86,30 +86,48 @@
     setText($("drive-slot"), `${view.prefix || "env"}${slot}`);
     setText($("drive-note"), drivable.includes(slot) ? "" : "(not a realtime sim_node slot: keys are refused)");
   }
+  // Camera frames are decoded off the main thread (createImageBitmap) and painted on the tile's
+  // canvas once per animation frame, the newest frame per tile only: a hidden page does neither,
+  // and the browser works about half as hard as with an <img> per frame (docs/view.md).
+  let painting = 0;
   function onFrame(buf) {
     if (buf.byteLength <= FRAME_HEADER) return;
     const dv = new DataView(buf);
     if (dv.getUint8(0) !== 1) return;
     const slot = dv.getUint16(1, true);
-    const seq = dv.getUint32(3, true);
+    const meta = { seq: dv.getUint32(3, true), episode: dv.getInt32(7, true), t: dv.getUint32(11, true) };
     const t = tile(slot);
-    const url = URL.createObjectURL(new Blob([new Uint8Array(buf, FRAME_HEADER)], { type: "image/jpeg" }));
-    const old = t.url;
-    t.url = url;
-    t.img.hidden = false;
-    t.canvas.hidden = true;
-    t.img.onload = () => { if (old) URL.revokeObjectURL(old); };
-    t.img.src = url;
-    t.frames += 1;
-    t.el.dataset.frames = String(t.frames);
-    t.el.dataset.seq = String(seq);
-    t.el.dataset.frameEpisode = String(dv.getInt32(7, true));
-    t.el.dataset.frameT = String(dv.getUint32(11, true));
-    view.framesShown += 1;
+    t.want = meta.seq;
+    if (document.hidden) return; // nobody looks: neither decode nor paint
+    createImageBitmap(new Blob([new Uint8Array(buf, FRAME_HEADER)], { type: "image/jpeg" })).then((bm) => {
+      if (t.want !== meta.seq) { bm.close(); return; } // a newer frame of this tile is on its way
+      if (t.pending) t.pending.bm.close();
+      t.pending = { bm, meta };
+      if (!painting) painting = requestAnimationFrame(paint);
+    }, () => {}); // a frame that does not decode is skipped
+  }
+  function paint() {
+    painting = 0;
+    for (const t of tiles.values()) {
+      if (!t.pending) continue;
+      const { bm, meta } = t.pending;
+      t.pending = null;
+      if (t.cam.width !== bm.width || t.cam.height !== bm.height) { t.cam.width = bm.width; t.cam.height = bm.height; }
+      t.cam.getContext("2d").drawImage(bm, 0, 0);
+      bm.close();
+      t.cam.hidden = false;
+      t.canvas.hidden = true;
+      t.frames += 1;
+      t.el.dataset.frames = String(t.frames);
+      t.el.dataset.seq = String(meta.seq);
+      t.el.dataset.frameEpisode = String(meta.episode);
+      t.el.dataset.frameT = String(meta.t);
+      view.framesShown += 1;
+    }
   }
   function drawStates(t, states) {
     // vector tasks: each state dimension as a line over the last steps, scaled to the tile
-    t.img.hidden = true;
+    t.cam.hidden = true;
     t.canvas.hidden = false;
     const c = t.canvas, g = c.getContext("2d");
     g.fillStyle = "#111"; g.fillRect(0, 0, c.width, c.height);
