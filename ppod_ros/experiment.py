@@ -38,6 +38,7 @@ from ppod_ros.core.config import Config, ConfigError, effective_replay
 from ppod_ros.core.episode import Episode
 from ppod_ros.core.registry import Algorithm, algorithm
 from ppod_ros.io.bags import EpisodeFileError, read_episode
+from ppod_ros.io.files import atomic_write
 
 if TYPE_CHECKING:  # torch is imported by the parts that use it: the sim and replay nodes never load it
     from ppod_ros.algo.bc import PolicyServer
@@ -426,10 +427,8 @@ class RunLogger:
         import torch
 
         d.mkdir(exist_ok=True)
-        path = d / f"model_{learner.frames:09d}.pt"
-        tmp = path.with_suffix(".tmp")
-        torch.save({"model": learner.model.state_dict(), "frames": learner.frames, "updates": learner.updates}, tmp)
-        tmp.replace(path)
+        snapshot = {"model": learner.model.state_dict(), "frames": learner.frames, "updates": learner.updates}
+        atomic_write(d / f"model_{learner.frames:09d}.pt", lambda f: torch.save(snapshot, f))
         self._snapshot_at = learner.frames // every * every + every
 
     def write_summary(self, summary: dict[str, Any]) -> Path:

@@ -2,7 +2,9 @@
 
 A checkpoint holds the learner (model, optimiser, counters, per-slot state), every RNG, the
 training history and, for the in-process trainer, the pickled running world when it can be
-pickled (envs, sources, coordinator, in-flight steps).
+pickled (envs, sources, coordinator, in-flight steps). It is written with
+:func:`ppod_ros.io.files.atomic_write`: a crash or a power cut leaves the previous checkpoint or
+the new one, synced to disk.
 """
 
 from __future__ import annotations
@@ -12,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+
+from ppod_ros.io.files import atomic_write
 
 
 def rng_state() -> dict:
@@ -26,11 +30,7 @@ def set_rng_state(s: dict) -> None:
 
 def save_checkpoint(path: Path, learner, history: list, world: bytes | None = None, **extra) -> Path:
     state = {"learner": learner.state_dict(), "rng": rng_state(), "history": list(history), "world": world, **extra}
-    path = Path(path)
-    tmp = path.with_suffix(".tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)
-    return path
+    return atomic_write(Path(path), lambda f: torch.save(state, f))
 
 
 def load_checkpoint(path: Path, learner) -> dict:

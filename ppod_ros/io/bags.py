@@ -48,6 +48,7 @@ import numpy as np
 from ppod_ros.core import wire
 from ppod_ros.core.episode import Episode, validate_episode
 from ppod_ros.core.protocol import new_episode_uid
+from ppod_ros.io.files import fsync_path
 
 log = logging.getLogger(__name__)
 
@@ -247,7 +248,7 @@ def write_episode(
                 writer.set_custom_data(key, text)
         if fsync:  # the bytes on disk before the name appears (a crash leaves the old state or the new one)
             for f in bag_dir.iterdir():
-                _fsync(f)
+                fsync_path(f)
         if path.suffix == ".mcap":
             src = bag_dir / f"{stem}.mcap"
             if overwrite or not path.exists():
@@ -262,19 +263,10 @@ def write_episode(
                 os.rename(path, trash)
             os.rename(bag_dir, path)
         if fsync:
-            _fsync(path.parent)
+            fsync_path(path.parent)
     finally:
         shutil.rmtree(tmp_root, ignore_errors=True)
     return path
-
-
-def _fsync(path: Path) -> None:
-    """fsync a file or a directory (its entries)."""
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 # ---------------------------------------------------------------------------------------------

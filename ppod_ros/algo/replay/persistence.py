@@ -13,7 +13,6 @@ import dataclasses
 import json
 import logging
 import math
-import os
 import shutil
 import threading
 import time
@@ -26,6 +25,7 @@ from ppod_ros.algo.replay.schedule import Schedule, episode_priority
 from ppod_ros.core.config import ReplayConfig
 from ppod_ros.core.protocol import EPISODE_UID_MAX
 from ppod_ros.io.bags import EpisodeFileError, read_episode, write_episode
+from ppod_ros.io.files import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -76,14 +76,7 @@ def save_store(store: ReplayStore, directory, extra: dict | None = None) -> Path
         ],
         "extra": store.extra,
     }
-    path = d / INDEX_NAME
-    tmp = d / f".{INDEX_NAME}.tmp"
-    with tmp.open("w") as f:
-        json.dump(index, f, indent=1, default=_json_default)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(d)
+    path = atomic_write(d / INDEX_NAME, lambda f: f.write(json.dumps(index, indent=1, default=_json_default).encode()))
     keep = {e.bag_name for e in store._dr + store._dv}
     for bag in epdir.iterdir():
         if bag.name in keep:
@@ -170,19 +163,6 @@ def _json_default(o):
     if isinstance(o, np.ndarray):
         return o.tolist()
     return str(o)
-
-
-def _fsync_dir(d: Path) -> None:
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:  # pragma: no cover - platforms without directory fds
-        return
-    try:
-        os.fsync(fd)
-    except OSError:  # pragma: no cover
-        pass
-    finally:
-        os.close(fd)
 
 
 class BackgroundSaver:
