@@ -13,6 +13,18 @@ live episodes. Each run writes ``OUT/<method>_s<seed>.json`` as soon as it ends 
 skipped, so an interrupted benchmark resumes. At the end it writes ``OUT/summary.json`` and
 ``OUT/success.png`` (mean, min and max over seeds, the paper's figure style) and prints
 frames-to-0.85-success per method.
+
+The paper tuned rho for PPO+D and for PPO+BC separately. ``--rho 0.1 0.3 0.5`` sweeps it: every
+run of a method with a replay ratio (``ppod``, ``ppo_bc``, ``ppo_bc_nobuf``) is made once per
+value (``OUT/<method>_rho<r>_s<seed>.json``), and ``summary.json`` gets, per method, ``sweep`` (the
+mean final success at each rho) and ``best_rho`` (the rho with the highest mean; ties go to the
+smaller). ``--best-rho-from SWEEP/summary.json`` then runs each method at its own best rho
+(recorded as ``best_rho`` in the new summary)::
+
+    .venv/bin/python bench/sparse_benchmark.py --methods ppod ppo_bc --seeds 0 --rho 0.1 0.3 0.5 \
+        --frames 3000000 --out bench/results/sparse_lunar_lander_rho
+    .venv/bin/python bench/sparse_benchmark.py --methods ppod ppo_bc --seeds 0 1 2 3 4 --frames 3000000 \
+        --best-rho-from bench/results/sparse_lunar_lander_rho/summary.json --out bench/results/sparse_lunar_lander_best
 """
 
 from __future__ import annotations
@@ -40,22 +52,41 @@ METHODS = {
 }
 
 
-def run_one(config: str, method: str, seed: int, frames: int, out: str, extra: list[str]) -> dict:
-    from ppod_ros.core.config import load_config
+SWEPT = ("ppod", "ppo_bc", "ppo_bc_nobuf")  # the methods with a replay ratio
+
+
+def run_key(method: str, seed: int, rho: float | None) -> str:
+    """The file stem of one run: ``ppod_s0``, or ``ppod_rho0.3_s0`` in a sweep."""
+    return f"{method}_s{seed}" if rho is None else f"{method}_rho{rho:g}_s{seed}"
+
+
+def run_one(
+    config: str, method: str, seed: int, frames: int, out: str, extra: list[str], rho: float | None = None
+) -> dict:
+    from ppod_ros.core.config import effective_replay, load_config
     from ppod_ros.trainer import train
 
+    key = run_key(method, seed, rho)
     overrides = METHODS[method] + [
         f"seed={seed}",
         f"total_frames={frames}",
-        f"run_dir={out}/runs/{method}_s{seed}",
+        f"run_dir={out}/runs/{key}",
         "log.progress=false",
         "log.checkpoint_every=0",
         *extra,
+        *([f"replay.rho={rho}"] if rho is not None else []),
     ]
     cfg = load_config(config, overrides)
     t0 = time.perf_counter()
     s = train(cfg, log=lambda *_: None)
-    res = {"method": method, "seed": seed, "wall_s": time.perf_counter() - t0, "config": config, "overrides": overrides}
+    res = {
+        "method": method,
+        "seed": seed,
+        "rho": effective_replay(cfg).rho,  # the initial rho (0 for the methods that never replay)
+        "wall_s": time.perf_counter() - t0,
+        "config": config,
+        "overrides": overrides,
+    }
     if method == "bc":
         res.update(
             final_success=s["success_rate"],
@@ -76,13 +107,15 @@ def run_one(config: str, method: str, seed: int, frames: int, out: str, extra: l
             final_rho=s.get("rho"),
             final_dr=s.get("dr_size"),
         )
-    Path(out, f"{method}_s{seed}.json").write_text(json.dumps(res, indent=1))
+    Path(out, f"{key}.json").write_text(json.dumps(res, indent=1))
     return res
 
 
 def _on_grid(grid, curve, constant: bool):
     """A per-update curve [[frames, value], ...] on the common frame grid (NaN -> 0, 0 at frame 0)."""
-    c = np.array([[f, 0.0 if v != v else v] for f, v in curve], dtype=float)
+    c = np.array([[f, 0.0 if v != v else v] for f, v in curve], dtype=float).reshape(-1, 2)
+    if not len(c):  # a run too short for one recorded update
+        return np.zeros_like(grid)
     if constant:
         return np.full_like(grid, c[0, 1])
     return np.interp(grid, np.r_[0.0, c[:, 0]], np.r_[0.0, c[:, 1]])
@@ -95,7 +128,14 @@ def frames_to(curve, level):
     return None
 
 
-def summarise(out: Path, methods, seeds, frames: int, level: float) -> dict:
+def best_rho(sweep: dict[str, float]) -> float:
+    """The rho with the highest mean final success (``sweep``: rho as text -> mean); ties: the smaller."""
+    return float(min(sweep, key=lambda r: (-sweep[r], float(r))))
+
+
+def summarise(
+    out: Path, methods, seeds, frames: int, level: float, rhos=None, chosen: dict[str, float] | None = None
+) -> dict:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -109,12 +149,16 @@ def summarise(out: Path, methods, seeds, frames: int, level: float) -> dict:
         "methods": {},
     }
     fig, (ax, ax_r) = plt.subplots(1, 2, figsize=(12, 4.2))
-    for m in methods:
-        runs = [json.loads(p.read_text()) for s in seeds if (p := out / f"{m}_s{s}.json").exists()]
+    groups = [
+        (m, rho) for m in methods for rho in (rhos if rhos and m in SWEPT else [None])
+    ]  # one curve per method, or per method and rho in a sweep
+    for m, rho in groups:
+        runs = [json.loads(p.read_text()) for s in seeds if (p := out / f"{run_key(m, s, rho)}.json").exists()]
         if not runs:
             continue
+        name = m if rho is None else f"{m} rho {rho:g}"
         curves = np.array([_on_grid(grid, r["curve"], m == "bc") for r in runs])
-        (line,) = ax.plot(grid, curves.mean(0), label=f"{m} ({len(runs)} seeds)")
+        (line,) = ax.plot(grid, curves.mean(0), label=f"{name} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
         ax.fill_between(grid, curves.min(0), curves.max(0), alpha=0.2, color=line.get_color())
         if m == "bc" and all(r.get("final_return") is not None for r in runs):
             rets = np.array([np.full_like(grid, r["final_return"]) for r in runs])
@@ -123,19 +167,27 @@ def summarise(out: Path, methods, seeds, frames: int, level: float) -> dict:
         else:  # runs saved before return curves were recorded
             rets = None
         if rets is not None:
-            ax_r.plot(grid, rets.mean(0), color=line.get_color(), label=f"{m} ({len(runs)} seeds)")
+            ax_r.plot(grid, rets.mean(0), color=line.get_color(), label=name)
             ax_r.fill_between(grid, rets.min(0), rets.max(0), alpha=0.2, color=line.get_color())
         hits = [
             frames_to(r["curve"], level) if m != "bc" else (0 if r["final_success"] >= level else None) for r in runs
         ]
-        summary["methods"][m] = {
+        entry = {
             "seeds": [r["seed"] for r in runs],
             "final_success": [r["final_success"] for r in runs],
             f"frames_to_{level}": hits,
             "final_return": [r.get("final_return") for r in runs],
             "fps": [r.get("fps") for r in runs],
             "wall_s": [r["wall_s"] for r in runs],
+            "rho": sorted({r["rho"] for r in runs if r.get("rho") is not None}) or None,
         }
+        if rho is None:
+            summary["methods"][m] = {**entry, **({"best_rho": chosen[m]} if chosen and m in chosen else {})}
+        else:  # a sweep: each rho's runs, the mean, and the best rho so far
+            sw = summary["methods"].setdefault(m, {"by_rho": {}, "sweep": {}})
+            sw["by_rho"][f"{rho:g}"] = entry
+            sw["sweep"][f"{rho:g}"] = round(float(np.mean(entry["final_success"])), 4)
+            sw["best_rho"] = best_rho(sw["sweep"])
     ax.set_xlabel("frames (learner steps, replayed included)")
     ax.set_ylabel("success rate (last 100 live episodes)")
     ax.set_ylim(-0.02, 1.02)
@@ -161,35 +213,70 @@ def main() -> None:
     ap.add_argument("--out", type=Path, help="default bench/results/<config name>")
     ap.add_argument("--set", dest="extra", action="append", default=[], help="extra config override for every run")
     ap.add_argument("--summarise-only", action="store_true", help="no new runs: table, JSON and plot of the saved ones")
+    ap.add_argument("--rho", type=float, nargs="+", help="sweep replay.rho: each run of ppod / ppo_bc* once per value")
+    ap.add_argument(
+        "--best-rho-from", type=Path, metavar="SUMMARY", help="a sweep's summary.json: each method at its best rho"
+    )
     args = ap.parse_args()
+    if args.rho and args.best_rho_from:
+        ap.error("--rho and --best-rho-from: one or the other")
+    chosen: dict[str, float] = {}
+    if args.best_rho_from:
+        try:
+            swept = json.loads(args.best_rho_from.read_text())["methods"]
+            chosen = {m: float(swept[m]["best_rho"]) for m in args.methods if m in SWEPT}
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            ap.error(
+                f"--best-rho-from {args.best_rho_from}: no best_rho for "
+                f"{sorted(set(args.methods) & set(SWEPT))} ({exc!r})"
+            )
     out = args.out or ROOT / "bench" / "results" / Path(args.config).stem
     out.mkdir(parents=True, exist_ok=True)
     # seed-major order: an interrupted benchmark has every method at its first seeds
-    todo = (
-        []
-        if args.summarise_only
-        else [(m, s) for s in args.seeds for m in args.methods if not (out / f"{m}_s{s}.json").exists()]
-    )
+    runs = [
+        (m, s, rho)
+        for s in args.seeds
+        for m in args.methods
+        for rho in (args.rho if args.rho and m in SWEPT else [None])
+    ]
+    todo = [] if args.summarise_only else [r for r in runs if not (out / f"{run_key(*r)}.json").exists()]
     print(f"{len(todo)} runs to do, results in {out}", flush=True)
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        futs = {pool.submit(run_one, args.config, m, s, args.frames, str(out), args.extra): (m, s) for m, s in todo}
+        futs = {
+            pool.submit(
+                run_one,
+                args.config,
+                m,
+                s,
+                args.frames,
+                str(out),
+                args.extra + ([f"replay.rho={chosen[m]}"] if m in chosen else []),
+                rho,
+            ): (m, s, rho)
+            for m, s, rho in todo
+        }
         for f in as_completed(futs):
-            m, s = futs[f]
+            key = run_key(*futs[f])
             try:
                 r = f.result()
-                print(f"{m} seed {s}: final success {r['final_success']:.2f}, {r['wall_s']:.0f} s", flush=True)
+                print(f"{key}: final success {r['final_success']:.2f}, {r['wall_s']:.0f} s", flush=True)
             except Exception as exc:  # noqa: BLE001 - report and go on with the other runs
-                print(f"{m} seed {s} failed: {exc!r}", flush=True)
-    summary = summarise(out, args.methods, args.seeds, args.frames, args.level)
+                print(f"{key} failed: {exc!r}", flush=True)
+    summary = summarise(out, args.methods, args.seeds, args.frames, args.level, args.rho, chosen)
     print(
-        f"\n| method | seeds | final success (per seed) | final return (per seed) | frames to {args.level} (per seed) |"
-        "\n|---|---|---|---|---|"
+        "\n| method | rho | seeds | final success (per seed) | final return (per seed) "
+        f"| frames to {args.level} (per seed) |"
+        "\n|---|---|---|---|---|---|"
     )
-    for m, r in summary["methods"].items():
-        fs = ", ".join(f"{x:.2f}" for x in r["final_success"])
-        fr = ", ".join("-" if x is None else f"{x:.2f}" for x in r["final_return"])
-        ft = ", ".join("not reached" if x is None else f"{x / 1e6:.2f} M" for x in r[f"frames_to_{args.level}"])
-        print(f"| {m} | {len(r['seeds'])} | {fs} | {fr} | {ft} |")
+    for m, entry in summary["methods"].items():
+        rows = entry["by_rho"].items() if "by_rho" in entry else [(entry.get("best_rho", "-"), entry)]
+        for rho, r in rows:
+            fs = ", ".join(f"{x:.2f}" for x in r["final_success"])
+            fr = ", ".join("-" if x is None else f"{x:.2f}" for x in r["final_return"])
+            ft = ", ".join("not reached" if x is None else f"{x / 1e6:.2f} M" for x in r[f"frames_to_{args.level}"])
+            print(f"| {m} | {rho} | {len(r['seeds'])} | {fs} | {fr} | {ft} |")
+        if "best_rho" in entry and "sweep" in entry:
+            print(f"best rho for {m}: {entry['best_rho']:g} (mean final success per rho: {entry['sweep']})")
 
 
 if __name__ == "__main__":
