@@ -540,16 +540,21 @@ def to_json(cfg: Config) -> str:
 
 
 # --- the command-line options shared by `ppod train` and `ppod launch` -------------------------
-def add_override_arguments(ap: argparse.ArgumentParser) -> None:
-    """The ``--set``/``--frames``/``--run-dir`` options shared by ``ppod train`` and ``ppod launch``."""
+def add_set_argument(ap, example: str = "ppo.lr=1e-4", what: str = "a parameter") -> None:
+    """``--set GROUP.KEY=VALUE`` (repeatable, into ``args.overrides``): every command that reads a config."""
     ap.add_argument(
         "--set",
         dest="overrides",
         action="append",
         default=[],
         metavar="GROUP.KEY=VALUE",
-        help="override a parameter, e.g. --set ppo.lr=1e-4 (repeatable)",
+        help=f"override {what}, e.g. --set {example} (repeatable)",
     )
+
+
+def add_override_arguments(ap: argparse.ArgumentParser) -> None:
+    """The ``--set``/``--frames``/``--run-dir`` options shared by ``ppod train`` and ``ppod launch``."""
+    add_set_argument(ap)
     ap.add_argument("--frames", type=int, help="shortcut for --set total_frames=N")
     ap.add_argument("--run-dir", help="shortcut for --set run_dir=DIR")
 

@@ -40,6 +40,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ppod_ros.core.config import add_set_argument
 from ppod_ros.core.protocol import StepMsg
 from ppod_ros.core.sessions.capture import KEY_BINDINGS, CaptureSession, DemoWriter, key_to_twist
 from ppod_ros.core.sessions.pairing import StepPairer
@@ -306,14 +307,7 @@ def add_record_parser(sub) -> None:
     rec.add_argument("--speed", type=float, default=1.0, help="keyboard: linear.x of a forward key")
     rec.add_argument("--turn", type=float, default=1.0, help="keyboard: angular.z of a turn key")
     rec.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else 0)")
-    rec.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="GROUP.KEY=VALUE",
-        help="override a config parameter, e.g. --set seed=3 (repeatable)",
-    )
+    add_set_argument(rec, "seed=3", "a config parameter")
 
 
 def main(args) -> int:

@@ -26,7 +26,7 @@ import json
 import sys
 from pathlib import Path
 
-from ppod_ros.core.config import ConfigError, load_config
+from ppod_ros.core.config import ConfigError, add_set_argument, load_config
 
 
 class Recorder:
@@ -137,14 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--episodes", type=int, default=50, help="episodes to run (default 50)")
     ap.add_argument("--seed", type=int, default=10_000, help="seed of the first episode (default 10000)")
     ap.add_argument("--stochastic", action="store_true", help="sample actions instead of taking the mode")
-    ap.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="GROUP.KEY=VALUE",
-        help="override a parameter of the run's config, e.g. --set env_kwargs.max_steps=50",
-    )
+    add_set_argument(ap, "env_kwargs.max_steps=50", "a parameter of the run's config")
     ap.add_argument("--weights", type=Path, help="evaluate this file instead (e.g. RUN_DIR/snapshots/model_*.pt)")
     ap.add_argument("--video", type=Path, metavar="PATH", help="save the first episode: .gif, or a PNG strip")
     ap.add_argument("--trajectory", type=Path, metavar="PATH", help="save the episodes' paths (arena tasks), PNG")

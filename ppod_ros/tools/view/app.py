@@ -14,6 +14,8 @@ import signal
 import sys
 from pathlib import Path
 
+from ppod_ros.core.config import add_set_argument
+
 LOOPBACK_NAMES = {"localhost", "ip6-localhost"}
 
 
@@ -81,14 +83,7 @@ def parser() -> argparse.ArgumentParser:
         help="also serve a foxglove-sdk WebSocket for the Foxglove app (needs the `foxglove` extra)",
     )
     p.add_argument("--foxglove-port", type=int, default=8765, help="port of the Foxglove WebSocket (default 8765)")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="GROUP.KEY=VALUE",
-        help="override a config parameter (with --config; repeatable)",
-    )
+    add_set_argument(p, "ros.slot_prefix=env", "a config parameter (with --config)")
     return p
 
 
