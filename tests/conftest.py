@@ -164,6 +164,14 @@ def node_procs(ros_env, tmp_path):
         p.stop(timeout=5.0)
 
 
+def ppod_launch(node_procs, config, ros_domain, run_dir, *args, sets=()):
+    """``ppod launch CONFIG`` on the test's domain into ``run_dir``: ``--set`` for each of ``sets``,
+    then ``args`` (which win over ``sets``), started with ``node_procs`` (stopped at teardown)."""
+    cmd = [sys.executable, "-m", "ppod_ros.tools.cli", "launch", str(config), "--domain-id", str(ros_domain)]
+    cmd += ["--run-dir", str(run_dir), "--no-color", *(a for s in sets for a in ("--set", s)), *args]
+    return node_procs(cmd, name="launch", ros_args=False)
+
+
 def poll_until(predicate, timeout: float, what, procs=(), idle=lambda: time.sleep(0.2)):
     """Call ``idle()`` until ``predicate()`` is truthy and return it; fail the test with ``what`` (a
     string or a callable giving one) after ``timeout``, or at once if one of ``procs`` (NodeProc)

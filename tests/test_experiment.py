@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import ppod_launch  # tests/ is on the path
 
 from ppod_ros.algo.replay import ReplayStore
 from ppod_ros.core.config import ConfigError, load_config
@@ -28,21 +29,7 @@ OFFLINE = [name for name, a in ALGORITHMS.items() if not a.online]
 
 def _launch(node_procs, ros_domain, run_dir, *args):
     """``ppod launch`` of the small corridor config on the test's domain, with ``args`` added."""
-    cmd = [
-        sys.executable,
-        "-m",
-        "ppod_ros.tools.cli",
-        "launch",
-        str(CONFIG),
-        "--domain-id",
-        str(ros_domain),
-        "--run-dir",
-        str(run_dir),
-        "--no-color",
-        *args,
-        *(a for o in SMALL for a in ("--set", o)),
-    ]
-    return node_procs(cmd, name="launch", ros_args=False)
+    return ppod_launch(node_procs, CONFIG, ros_domain, run_dir, *args, sets=SMALL)
 
 
 def _cfg(tmp_path: Path, algo: str, *extra: str):

@@ -6,11 +6,11 @@ from __future__ import annotations
 import os
 import re
 import signal
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import ppod_launch  # tests/ is on the path
 
 pytestmark = pytest.mark.ros
 
@@ -20,31 +20,8 @@ DEMOS = REPO / "ppod_ros" / "data" / "demos" / "corridor"
 
 
 def _launch(node_procs, ros_domain, run_dir, *extra):
-    return node_procs(
-        [
-            sys.executable,
-            "-m",
-            "ppod_ros.tools.cli",
-            "launch",
-            str(CONFIG),
-            "--domain-id",
-            str(ros_domain),
-            "--run-dir",
-            str(run_dir),
-            "--no-color",
-            "--set",
-            f"demo_dir={DEMOS}",
-            "--set",
-            "log.tensorboard=false",
-            "--set",
-            "ros.resend_timeout=0.5",
-            "--set",
-            "ros.lost_timeout=2.5",
-            *extra,
-        ],
-        name="launch",
-        ros_args=False,
-    )
+    sets = [f"demo_dir={DEMOS}", "log.tensorboard=false", "ros.resend_timeout=0.5", "ros.lost_timeout=2.5"]
+    return ppod_launch(node_procs, CONFIG, ros_domain, run_dir, *extra, sets=sets)
 
 
 def _pids(out: str) -> dict[str, int]:
