@@ -96,6 +96,8 @@ def test_subnet_and_server_discovery_set_what_ros_and_fast_dds_read():
         (dict(mode="server"), "needs the server's address"),
         (dict(mode="server", server="a:1;b:2"), "one discovery server"),
         (dict(mode="server", server="h:99999"), "HOST\\[:PORT\\]"),
+        (dict(mode="server", server="fe80::1"), "IPv6"),  # not read as host 'fe80:' and port 1
+        (dict(mode="server", server="[::1]:11811"), "IPv6"),
         (dict(mode="server", server="h:1", peers=["x"]), "--peers goes with --discovery subnet"),
         (dict(mode="subnet", server="h:1"), "--discovery-server goes with --discovery server"),
         (dict(mode="wide"), "must be one of"),

@@ -195,6 +195,8 @@ def server_address(text: str) -> str:
     text = text.strip()
     if ";" in text or not text:
         raise ValueError(f"one discovery server address HOST[:PORT] is supported, got {text!r}")
+    if text.count(":") > 1 or text.startswith("["):
+        raise ValueError(f"an IPv6 discovery server address is not supported, got {text!r}: use IPv4 or a host name")
     host, sep, port = text.rpartition(":") if ":" in text else (text, "", "")
     if not sep:
         return f"{text}:{DEFAULT_SERVER_PORT}"
