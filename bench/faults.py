@@ -43,6 +43,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from ppod_ros.io.files import temporary_path  # noqa: E402
 from ppod_ros.ros.environment import apply_ros_defaults, cleanup_shm, ros_environment, shm_files  # noqa: E402
 
 NODES = ("sim_node", "replay_node", "learner_node")
@@ -144,7 +145,7 @@ def in_service(stack: Stack, node: str, num_envs: int) -> bool:
 def saving(run_dir: Path, node: str) -> bool:
     """A temporary file of a save is there right now (the store's bags / index, or the checkpoint)."""
     if node == "learner_node":
-        return (run_dir / "checkpoint.tmp").exists()
+        return temporary_path(run_dir / "checkpoint.pt").exists()
     d = run_dir / "replay"
     try:
         return any(".tmp" in p.name for p in d.iterdir()) or any(".tmp" in p.name for p in (d / "episodes").iterdir())

@@ -18,8 +18,9 @@ The paper tuned rho for PPO+D and for PPO+BC separately. ``--rho 0.1 0.3 0.5`` s
 run of a method with a replay ratio (``ppod``, ``ppo_bc``, ``ppo_bc_nobuf``) is made once per
 value (``OUT/<method>_rho<r>_s<seed>.json``), and ``summary.json`` gets, per method, ``sweep`` (the
 mean final success at each rho) and ``best_rho`` (the rho with the highest mean; ties go to the
-smaller). ``--best-rho-from SWEEP/summary.json`` then runs each method at its own best rho
-(recorded as ``best_rho`` in the new summary)::
+smaller; ``warning`` when the rhos' seed sets differ). ``--best-rho-from SWEEP/summary.json`` then
+runs each method at its own best rho (``OUT/<method>_rho<r>_s<seed>.json``; ``best_rho`` in the
+new summary)::
 
     .venv/bin/python bench/sparse_benchmark.py --methods ppod ppo_bc --seeds 0 --rho 0.1 0.3 0.5 \
         --frames 3000000 --out bench/results/sparse_lunar_lander_rho
@@ -149,14 +150,18 @@ def summarise(
         "methods": {},
     }
     fig, (ax, ax_r) = plt.subplots(1, 2, figsize=(12, 4.2))
+    chosen = chosen or {}
+    # one curve per method (at its best rho with --best-rho-from), or per method and rho in a sweep
     groups = [
-        (m, rho) for m in methods for rho in (rhos if rhos and m in SWEPT else [None])
-    ]  # one curve per method, or per method and rho in a sweep
-    for m, rho in groups:
+        (m, rho, bool(rhos and m in SWEPT))
+        for m in methods
+        for rho in (rhos if rhos and m in SWEPT else [chosen.get(m)])
+    ]
+    for m, rho, swept in groups:
         runs = [json.loads(p.read_text()) for s in seeds if (p := out / f"{run_key(m, s, rho)}.json").exists()]
         if not runs:
             continue
-        name = m if rho is None else f"{m} rho {rho:g}"
+        name = m if not swept else f"{m} rho {rho:g}"
         curves = np.array([_on_grid(grid, r["curve"], m == "bc") for r in runs])
         (line,) = ax.plot(grid, curves.mean(0), label=f"{name} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
         ax.fill_between(grid, curves.min(0), curves.max(0), alpha=0.2, color=line.get_color())
@@ -181,13 +186,23 @@ def summarise(
             "wall_s": [r["wall_s"] for r in runs],
             "rho": sorted({r["rho"] for r in runs if r.get("rho") is not None}) or None,
         }
-        if rho is None:
-            summary["methods"][m] = {**entry, **({"best_rho": chosen[m]} if chosen and m in chosen else {})}
+        if not swept:
+            summary["methods"][m] = {**entry, **({"best_rho": chosen[m]} if m in chosen else {})}
         else:  # a sweep: each rho's runs, the mean, and the best rho so far
             sw = summary["methods"].setdefault(m, {"by_rho": {}, "sweep": {}})
             sw["by_rho"][f"{rho:g}"] = entry
             sw["sweep"][f"{rho:g}"] = round(float(np.mean(entry["final_success"])), 4)
             sw["best_rho"] = best_rho(sw["sweep"])
+    for m in [m for m in methods if rhos and m in SWEPT and m in summary["methods"]]:
+        sw, problems = summary["methods"][m], []
+        missing = [f"{r:g}" for r in rhos if f"{r:g}" not in sw["by_rho"]]
+        if missing:
+            problems.append(f"no run at rho {', '.join(missing)}")
+        seed_sets = {tuple(e["seeds"]) for e in sw["by_rho"].values()}
+        if len(seed_sets) > 1:  # a failed or missing run: the means are over different seeds
+            problems.append(f"the rhos were run on different seeds: {sorted(seed_sets)}")
+        if problems:
+            sw["warning"] = "; ".join(problems)
     ax.set_xlabel("frames (learner steps, replayed included)")
     ax.set_ylabel("success rate (last 100 live episodes)")
     ax.set_ylim(-0.02, 1.02)
@@ -220,16 +235,22 @@ def main() -> None:
     args = ap.parse_args()
     if args.rho and args.best_rho_from:
         ap.error("--rho and --best-rho-from: one or the other")
+    rhos = sorted({float(f"{r:g}") for r in args.rho}) if args.rho else None  # 0.3 and 0.30 are one run
     chosen: dict[str, float] = {}
     if args.best_rho_from:
         try:
-            swept = json.loads(args.best_rho_from.read_text())["methods"]
-            chosen = {m: float(swept[m]["best_rho"]) for m in args.methods if m in SWEPT}
+            sweep = json.loads(args.best_rho_from.read_text())
+            chosen = {m: float(sweep["methods"][m]["best_rho"]) for m in args.methods if m in SWEPT}
         except (OSError, ValueError, KeyError, TypeError) as exc:
             ap.error(
                 f"--best-rho-from {args.best_rho_from}: no best_rho for "
                 f"{sorted(set(args.methods) & set(SWEPT))} ({exc!r})"
             )
+        for m in chosen:
+            if "warning" in sweep["methods"][m]:
+                print(f"warning: {args.best_rho_from}, {m}: {sweep['methods'][m]['warning']}", flush=True)
+        if sweep.get("frames") != args.frames:
+            print(f"warning: the sweep ran {sweep.get('frames')} frames per run, these run {args.frames}", flush=True)
     out = args.out or ROOT / "bench" / "results" / Path(args.config).stem
     out.mkdir(parents=True, exist_ok=True)
     # seed-major order: an interrupted benchmark has every method at its first seeds
@@ -237,8 +258,8 @@ def main() -> None:
         (m, s, rho)
         for s in args.seeds
         for m in args.methods
-        for rho in (args.rho if args.rho and m in SWEPT else [None])
-    ]
+        for rho in (rhos if rhos and m in SWEPT else [chosen.get(m)])
+    ]  # a method at its best rho is keyed by it too: never mistaken for a run at the config's rho
     todo = [] if args.summarise_only else [r for r in runs if not (out / f"{run_key(*r)}.json").exists()]
     print(f"{len(todo)} runs to do, results in {out}", flush=True)
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
@@ -250,7 +271,7 @@ def main() -> None:
                 s,
                 args.frames,
                 str(out),
-                args.extra + ([f"replay.rho={chosen[m]}"] if m in chosen else []),
+                args.extra,
                 rho,
             ): (m, s, rho)
             for m, s, rho in todo
@@ -262,21 +283,27 @@ def main() -> None:
                 print(f"{key}: final success {r['final_success']:.2f}, {r['wall_s']:.0f} s", flush=True)
             except Exception as exc:  # noqa: BLE001 - report and go on with the other runs
                 print(f"{key} failed: {exc!r}", flush=True)
-    summary = summarise(out, args.methods, args.seeds, args.frames, args.level, args.rho, chosen)
+    summary = summarise(out, args.methods, args.seeds, args.frames, args.level, rhos, chosen)
+    if args.best_rho_from:
+        summary["best_rho_from"] = str(args.best_rho_from)
+        (out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(
         "\n| method | rho | seeds | final success (per seed) | final return (per seed) "
         f"| frames to {args.level} (per seed) |"
         "\n|---|---|---|---|---|---|"
     )
     for m, entry in summary["methods"].items():
-        rows = entry["by_rho"].items() if "by_rho" in entry else [(entry.get("best_rho", "-"), entry)]
+        rows = entry["by_rho"].items() if "by_rho" in entry else [(None, entry)]
         for rho, r in rows:
+            rho = rho or ", ".join(f"{x:g}" for x in r["rho"] or []) or "-"
             fs = ", ".join(f"{x:.2f}" for x in r["final_success"])
             fr = ", ".join("-" if x is None else f"{x:.2f}" for x in r["final_return"])
             ft = ", ".join("not reached" if x is None else f"{x / 1e6:.2f} M" for x in r[f"frames_to_{args.level}"])
             print(f"| {m} | {rho} | {len(r['seeds'])} | {fs} | {fr} | {ft} |")
         if "best_rho" in entry and "sweep" in entry:
             print(f"best rho for {m}: {entry['best_rho']:g} (mean final success per rho: {entry['sweep']})")
+        if "warning" in entry:
+            print(f"warning: {m}: {entry['warning']}")
 
 
 if __name__ == "__main__":

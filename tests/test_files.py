@@ -15,15 +15,21 @@ def test_atomic_write_replaces_whole_and_syncs_file_then_directory(tmp_path, mon
     target.write_bytes(b"old")
     events = []
     real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):  # what is synced, and how many bytes it holds then (all of them: flushed first)
+        events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}"), os.fstat(fd).st_size))
+        real_fsync(fd)
+
+    monkeypatch.setattr(files.os, "fsync", fsync)
     monkeypatch.setattr(
-        files.os, "fsync", lambda fd: (events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}"))), real_fsync(fd))
+        files.os, "replace", lambda a, b: (events.append(("replace", str(b), None)), real_replace(a, b))
     )
-    monkeypatch.setattr(files.os, "replace", lambda a, b: (events.append(("replace", str(b))), real_replace(a, b)))
     atomic_write(target, lambda f: f.write(b"new contents"))
     assert target.read_bytes() == b"new contents"
     tmp = str(tmp_path / ".checkpoint.pt.tmp")
     # the bytes are synced under the temporary name, then renamed, then the directory entry synced
-    assert events == [("fsync", tmp), ("replace", str(target)), ("fsync", str(tmp_path))]
+    dir_size = os.stat(tmp_path).st_size
+    assert events == [("fsync", tmp, 12), ("replace", str(target), None), ("fsync", str(tmp_path), dir_size)]
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
 
 
@@ -39,6 +45,19 @@ def test_a_failed_write_keeps_the_old_file_and_leaves_nothing(tmp_path):
         atomic_write(target, half)
     assert target.read_bytes() == b"old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["index.json"]
+
+
+def test_a_directory_that_cannot_be_synced_is_skipped_a_file_is_not(tmp_path, monkeypatch):
+    import errno
+
+    def einval(fd):
+        raise OSError(errno.EINVAL, "Invalid argument")
+
+    monkeypatch.setattr(files.os, "fsync", einval)
+    files.fsync_path(tmp_path)  # a mount without directory fsync: the save still counts
+    (tmp_path / "f").write_bytes(b"x")
+    with pytest.raises(OSError):
+        files.fsync_path(tmp_path / "f")
 
 
 def test_a_killed_writers_leftover_is_overwritten(tmp_path):

@@ -539,7 +539,7 @@ def to_json(cfg: Config) -> str:
     return json.dumps(cfg.to_dict(), indent=2, sort_keys=True)
 
 
-# --- the command-line options shared by `ppod train` and `ppod launch` -------------------------
+# --- the command-line options shared by the commands that read a config ------------------------
 def add_set_argument(ap, example: str = "ppo.lr=1e-4", what: str = "a parameter") -> None:
     """``--set GROUP.KEY=VALUE`` (repeatable, into ``args.overrides``): every command that reads a config."""
     ap.add_argument(

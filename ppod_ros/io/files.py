@@ -7,6 +7,7 @@ points at them, and the directory entry is synced after the rename.
 
 from __future__ import annotations
 
+import errno
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -14,15 +15,32 @@ from typing import BinaryIO
 
 
 def fsync_path(path: Path | str) -> None:
-    """fsync a file, or a directory (its entries); a platform without directory fds is skipped."""
+    """fsync a file, or a directory (its entries).
+
+    A directory that cannot be synced (a file system without directory fsync, e.g. some FUSE,
+    9p or virtiofs mounts, answers EINVAL) is skipped: the rename has happened, and refusing a
+    save that worked would lose more than it protects. A file's fsync failing is raised.
+    """
+    directory = os.path.isdir(path)
     try:
         fd = os.open(path, os.O_RDONLY)
-    except IsADirectoryError:  # pragma: no cover - platforms that refuse to open directories
-        return
+    except PermissionError:
+        if directory:
+            return
+        raise
     try:
         os.fsync(fd)
+    except OSError as exc:
+        if not (directory and exc.errno in (errno.EINVAL, errno.ENOTSUP, errno.EBADF)):
+            raise
     finally:
         os.close(fd)
+
+
+def temporary_path(path: Path | str) -> Path:
+    """Where :func:`atomic_write` writes ``path`` before the rename: ``.<name>.tmp`` beside it."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.tmp")
 
 
 def atomic_write(path: Path | str, write: Callable[[BinaryIO], object], *, fsync: bool = True) -> Path:
@@ -32,7 +50,7 @@ def atomic_write(path: Path | str, write: Callable[[BinaryIO], object], *, fsync
     leftover is overwritten by the next write); it is removed if ``write`` raises.
     """
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
+    tmp = temporary_path(path)
     try:
         with open(tmp, "wb") as f:
             write(f)

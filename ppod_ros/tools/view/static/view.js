@@ -73,7 +73,7 @@
       `<span class="hz"></span></div><div class="ep"></div>`;
     el.addEventListener("click", () => select(slot));
     t = { el, cam: el.querySelector("canvas.cam"), canvas: el.querySelector("canvas.states"), badge: el.querySelector(".badge"),
-          ep: el.querySelector(".ep"), hz: el.querySelector(".hz"), frames: 0, want: -1, pending: null };
+          ep: el.querySelector(".ep"), hz: el.querySelector(".hz"), frames: 0, arrived: 0, decoded: 0, pending: null };
     tiles.set(slot, t);
     const all = [...tiles.keys()].sort((a, b) => a - b);
     const after = all.indexOf(slot) + 1 < all.length ? tiles.get(all[all.indexOf(slot) + 1]).el : null;
@@ -87,8 +87,9 @@
     setText($("drive-note"), drivable.includes(slot) ? "" : "(not a realtime sim_node slot: keys are refused)");
   }
   // Camera frames are decoded off the main thread (createImageBitmap) and painted on the tile's
-  // canvas once per animation frame, the newest frame per tile only: a hidden page does neither,
-  // and the browser works about half as hard as with an <img> per frame (docs/view.md).
+  // canvas once per animation frame, the newest decoded frame per tile only; a hidden page does
+  // neither. A bare page of 8 such tiles took about 40 % less CPU than with an <img> per frame
+  // (docs/view.md).
   let painting = 0;
   function onFrame(buf) {
     if (buf.byteLength <= FRAME_HEADER) return;
@@ -97,10 +98,11 @@
     const slot = dv.getUint16(1, true);
     const meta = { seq: dv.getUint32(3, true), episode: dv.getInt32(7, true), t: dv.getUint32(11, true) };
     const t = tile(slot);
-    t.want = meta.seq;
     if (document.hidden) return; // nobody looks: neither decode nor paint
+    const n = ++t.arrived; // arrival order (a restarted sim starts its seq again)
     createImageBitmap(new Blob([new Uint8Array(buf, FRAME_HEADER)], { type: "image/jpeg" })).then((bm) => {
-      if (t.want !== meta.seq) { bm.close(); return; } // a newer frame of this tile is on its way
+      if (n < t.decoded) { bm.close(); return; } // a later frame of this tile is decoded already
+      t.decoded = n;
       if (t.pending) t.pending.bm.close();
       t.pending = { bm, meta };
       if (!painting) painting = requestAnimationFrame(paint);
