@@ -129,14 +129,38 @@ def evaluate_run(task: str, method: str, seed: int, out: Path, episodes: int = 5
             evaluate(run_dir, 10, 10_000, weights=snaps[i], trajectory=out / f"paths_{method}_s{seed}_{f:07d}.png")
     demo_dir = Path(load_config(ROOT / "config" / f"{task}.yaml").demo_dir)
     demos = sorted((demo_dir if demo_dir.is_absolute() else ROOT / demo_dir).glob("*.mcap"))
-    res["demo_lengths"] = [len(read_episode(p)) for p in demos]
+    episodes_shown = [read_episode(p) for p in demos]
+    res["demo_lengths"] = [len(e) for e in episodes_shown]
+    if "box_starts" in res:  # where the demonstrations' boxes were: the layouts the policy was shown
+        res["demo_box_starts"] = [demo_boxes(e.meta) for e in episodes_shown]
     (out / f"eval_{method}_s{seed}.json").write_text(json.dumps(res, indent=1))
     print(
         f"[{method} s{seed}] eval: success {res['success_rate']:.2f}, median length {res['median_length']:.0f} "
         f"(demonstration {res['demo_lengths']})",
         flush=True,
     )
+    for layout, d in res.get("success_by_boxes", {}).items():
+        shown = " (the demonstration's)" if any(layout == b for b in res["demo_box_starts"]) else ""
+        print(f"[{method} s{seed}]   boxes at {layout}{shown}: {d['successes']}/{d['episodes']}", flush=True)
     return res
+
+
+def demo_boxes(meta: dict) -> str | None:
+    """The box layout of a recorded demonstration (its env reset from its seed), as ``by_boxes`` keys it."""
+    import gymnasium as gym
+
+    import ppod_ros.envs  # noqa: F401 - registers the arenas
+    from ppod_ros.tools.evaluate import layout_key
+
+    if "env_id" not in meta or "seed" not in meta:
+        return None
+    env = gym.make(meta["env_id"])
+    try:
+        env.reset(seed=int(meta["seed"]))
+        boxes = sorted(np.round(env.unwrapped.state()["box_pos"][:, :2], 1).tolist())
+    finally:
+        env.close()
+    return layout_key(boxes)
 
 
 def frames_to(history, level: float):

@@ -297,6 +297,10 @@ def test_snapshots_and_ppod_eval_pictures_on_an_arena(tmp_path, capsys):
     assert cli([*args, "--video", str(gif), "--trajectory", str(paths), "--trajectory-episodes", "2"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["trained_frames"] == 32 and res["episodes"] == 3 and res["weights"] == str(snaps[0])
+    # one_box_easy's one box starts at the same place every episode: one layout, every episode in it
+    assert len(res["box_starts"]) == 3 and len({str(b) for b in res["box_starts"]}) == 1
+    (layout,) = res["success_by_boxes"].values()
+    assert layout == {"episodes": 3, "successes": sum(res["successes"])}
     with Image.open(gif) as im:  # the first episode's observations (<= 20 steps), upscaled 4x
         assert 2 <= im.n_frames <= 21 and im.size == (64 * 4, 64 * 4)
     with Image.open(paths) as im:
@@ -318,3 +322,15 @@ def test_resume_restarts_the_episodes_of_envs_whose_state_cannot_be_pickled(tmp_
     assert resumed.learner.updates == 2
     resumed.run()
     assert resumed.learner.updates == 3 and len(resumed.store.demos()) >= 1
+
+
+def test_success_by_box_layout_counts_each_layout_of_the_episodes():
+    from ppod_ros.tools.evaluate import by_boxes
+
+    starts = [[[5.0, 5.0]], [[15.0, 5.0]], [[5.0, 5.0]], None, [[5.0, 15.0], [15.0, 15.0]]]
+    got = by_boxes(starts, [True, False, False, True, True])
+    assert got == {
+        "(15, 5)": {"episodes": 1, "successes": 0},
+        "(5, 15); (15, 15)": {"episodes": 1, "successes": 1},
+        "(5, 5)": {"episodes": 2, "successes": 1},
+    }

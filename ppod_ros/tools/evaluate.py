@@ -11,7 +11,9 @@ learner of any online algorithm) or ``bc_model.pt`` (BC). The policy acts on its
 ``--stochastic``; the episodes use seeds ``--seed, --seed + 1, ...``, which no training slot used
 (those are ``seed * 1000 + k``). Prints success rate, mean return and the mean and median episode
 length as JSON; ``--out FILE`` saves them. ``--weights`` evaluates another file of the run instead
-(a snapshot kept with ``log.snapshot_every``: the policy at that point of training).
+(a snapshot kept with ``log.snapshot_every``: the policy at that point of training). On arena tasks
+the JSON also has each episode's box positions (``box_starts``) and the success per box layout
+(``success_by_boxes``): whether the policy solves layouts its demonstration did not show.
 
 Pictures: ``--video PATH`` saves the first episode as the policy saw it (camera tasks), a GIF for
 ``.gif``, else a strip of 10 frames (PNG); ``--trajectory PATH`` draws the paths of the first
@@ -30,15 +32,23 @@ from ppod_ros.core.config import ConfigError, add_set_argument, load_config
 
 
 class Recorder:
-    """Keeps what ``--video`` and ``--trajectory`` need while the episodes run."""
+    """Keeps what ``--video`` and ``--trajectory`` need while the episodes run, and on arena tasks
+    where each episode's boxes started (:func:`by_boxes`)."""
 
     def __init__(self, video: bool, trajectories: int):
         self.video, self.trajectories = video, trajectories
         self.frames: list = []
         self.states: list[list[dict]] = []
+        self.box_starts: list[list[list[float]] | None] = []
 
     def __call__(self, i: int, env, obs) -> None:
         import numpy as np
+
+        if i == len(self.box_starts):  # the episode's first observation, right after its reset
+            state = getattr(env.unwrapped, "state", None)
+            boxes = state().get("box_pos") if callable(state) else None
+            # floor-plan (x, z) of each box, PyBullet's (x, y), in the order of the arena's candidates
+            self.box_starts.append(None if boxes is None else sorted(np.round(boxes[:, :2], 1).tolist()))
 
         if self.video and i == 0:
             o = np.asarray(obs)
@@ -52,6 +62,25 @@ class Recorder:
             if i == len(self.states):
                 self.states.append([])
             self.states[i].append(state())
+
+
+def layout_key(boxes) -> str:
+    """``[[5.0, 5.0], [15.0, 15.0]]`` -> ``"(5, 5); (15, 15)"``: a box layout as :func:`by_boxes` names it."""
+    return "; ".join(f"({x:g}, {z:g})" for x, z in boxes)
+
+
+def by_boxes(box_starts, successes) -> dict[str, dict]:
+    """Success per box layout: ``{"(5.0, 5.0)": {"episodes": 12, "successes": 11}, ...}``; for
+    tasks whose boxes vary (``one_box_hard``, ``two_boxes_easy``) this says whether the policy
+    solves the layouts the demonstration did not show."""
+    out: dict[str, dict] = {}
+    for boxes, ok in zip(box_starts, successes):
+        if boxes is None:
+            continue
+        d = out.setdefault(layout_key(boxes), {"episodes": 0, "successes": 0})
+        d["episodes"] += 1
+        d["successes"] += int(bool(ok))
+    return dict(sorted(out.items()))
 
 
 def save_video(frames, path: Path, scale: int = 4) -> Path:
@@ -117,6 +146,9 @@ def evaluate(
     finally:
         env.close()
     res.update(run_dir=str(run_dir), weights=str(weights), task=cfg.task, seed=seed, deterministic=deterministic)
+    if any(b is not None for b in rec.box_starts):
+        res["box_starts"] = rec.box_starts
+        res["success_by_boxes"] = by_boxes(rec.box_starts, res["successes"])
     frames = state["learner"]["frames"] if "learner" in state else state.get("frames")
     if frames is not None:
         res["trained_frames"] = int(frames)
