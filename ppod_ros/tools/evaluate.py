@@ -47,7 +47,7 @@ class Recorder:
         if i == len(self.box_starts):  # the episode's first observation, right after its reset
             state = getattr(env.unwrapped, "state", None)
             boxes = state().get("box_pos") if callable(state) else None
-            # floor-plan (x, z) of each box, PyBullet's (x, y), in the order of the arena's candidates
+            # floor-plan (x, z) of each box (PyBullet's x, y), sorted: a layout, whatever the boxes' order
             self.box_starts.append(None if boxes is None else sorted(np.round(boxes[:, :2], 1).tolist()))
 
         if self.video and i == 0:
@@ -70,7 +70,7 @@ def layout_key(boxes) -> str:
 
 
 def by_boxes(box_starts, successes) -> dict[str, dict]:
-    """Success per box layout: ``{"(5.0, 5.0)": {"episodes": 12, "successes": 11}, ...}``; for
+    """Success per box layout: ``{"(5, 5)": {"episodes": 12, "successes": 11}, ...}``; for
     tasks whose boxes vary (``one_box_hard``, ``two_boxes_easy``) this says whether the policy
     solves the layouts the demonstration did not show."""
     out: dict[str, dict] = {}
