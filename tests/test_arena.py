@@ -335,8 +335,13 @@ def test_pushed_box_bridges_the_gap(reduced):
         env.close()
 
 
-@pytest.mark.parametrize("task,reduced", [("one_box_easy", False), ("two_boxes_hard", True)])
+@pytest.mark.parametrize("reduced", [False, True])
+@pytest.mark.parametrize("task", TASKS)
 def test_no_way_to_the_goal_without_a_bridge(task, reduced):
+    """Every arena, full and reduced: without a box in the gap, the goal cannot be reached, not
+    even by driving off the other block at full speed (the reduced one-box gap is 2.25 wide: a
+    robot at 8 units/s flew far enough across it to touch the sphere from below the goal block's
+    top, until the goal check asked for the robot to be on that top)."""
     env = _env(task, reduced)
     try:
         sp = env.arena

@@ -268,6 +268,7 @@ _TABLE = {
 # Reduced variants: geometry x 0.5 (arena 20 x 20, blocks 1 high, boxes 2 x 1 x 2, ramp 4 x 1 x 4,
 # goal diameter 1.5), the same 0.5 clearance in the gaps, a smaller agent, 64 x 64 pixels and these
 # time limits (frames).
+GOAL_STAND_TOLERANCE = 0.1  # the goal counts only with the robot's bottom this close (x block height) to the top
 REDUCED_SCALE = 0.5
 REDUCED_TIME_LIMIT = {"one_box_easy": 500, "one_box_hard": 600, "two_boxes_easy": 800, "two_boxes_hard": 900}
 REDUCED_AGENT = AgentParams(
@@ -724,8 +725,11 @@ class ArenaEnv(gym.Env):
         sp = self.arena
         pos, orn = p.getBasePositionAndOrientation(self._agent, physicsClientId=self._cid)
         gb = sp.goal_block
-        if pos[2] - sp.agent.half_height < gb.z1 - 0.25 * sp.block_height:
-            return False  # not on the goal block (e.g. on the floor beside it)
+        if pos[2] - sp.agent.half_height < gb.z1 - GOAL_STAND_TOLERANCE * sp.block_height:
+            # not standing on the goal block: on the floor beside it, or in the air over the gap
+            # (with a looser 0.25 a reduced one-box robot flew off the other block far enough to
+            # touch the sphere from 0.25 below the top, and never needed the box)
+            return False
         # distance from the sphere centre to the agent's footprint (an oriented rectangle)
         yaw = _quat_yaw(orn)
         c, s = math.cos(yaw), math.sin(yaw)
