@@ -88,8 +88,8 @@
   }
   // Camera frames are decoded off the main thread (createImageBitmap) and painted on the tile's
   // canvas once per animation frame, the newest decoded frame per tile only; a hidden page does
-  // neither. A bare page of 8 such tiles took about 40 % less CPU than with an <img> per frame
-  // (docs/view.md).
+  // neither. A bare page of 8 such tiles takes about half the CPU of an <img> per frame
+  // (bench/view_tiles.py, docs/view.md).
   let painting = 0;
   function onFrame(buf) {
     if (buf.byteLength <= FRAME_HEADER) return;
