@@ -340,13 +340,13 @@ def test_inconsistent_lengths_and_keys(tmp_path):
 
 
 def test_metadata_length_mismatch(tmp_path):
-    import yaml
-
     d = write_episode(tmp_path / "bag", make_episode(T=5, kind="vector"))
     meta_file = d / "metadata.yaml"
-    m = yaml.safe_load(meta_file.read_text())
-    m["rosbag2_bagfile_information"]["custom_data"]["ppod.length"] = "7"
-    meta_file.write_text(yaml.safe_dump(m))
+    text = meta_file.read_text()
+    assert text.count("ppod.length: '5'") == 1
+    # only that value changes: a YAML round trip (PyYAML's 1.1 dump, read back as YAML 1.2) could
+    # also retype the random checksum, e.g. '1234e567', and fail on that instead
+    meta_file.write_text(text.replace("ppod.length: '5'", "ppod.length: '7'"))
     with pytest.raises(EpisodeFileError, match="metadata says 7 steps"):
         read_episode(d)
 
