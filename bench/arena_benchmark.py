@@ -150,14 +150,14 @@ def demo_boxes(meta: dict) -> str | None:
     import gymnasium as gym
 
     import ppod_ros.envs  # noqa: F401 - registers the arenas
-    from ppod_ros.tools.evaluate import layout_key
+    from ppod_ros.tools.evaluate import box_layout, layout_key
 
     if "env_id" not in meta or "seed" not in meta:
         return None
     env = gym.make(meta["env_id"])
     try:
         env.reset(seed=int(meta["seed"]))
-        boxes = sorted(np.round(env.unwrapped.state()["box_pos"][:, :2], 1).tolist())
+        boxes = box_layout(env.unwrapped.state())
     finally:
         env.close()
     return layout_key(boxes)

@@ -46,9 +46,7 @@ class Recorder:
 
         if i == len(self.box_starts):  # the episode's first observation, right after its reset
             state = getattr(env.unwrapped, "state", None)
-            boxes = state().get("box_pos") if callable(state) else None
-            # floor-plan (x, z) of each box (PyBullet's x, y), sorted: a layout, whatever the boxes' order
-            self.box_starts.append(None if boxes is None else sorted(np.round(boxes[:, :2], 1).tolist()))
+            self.box_starts.append(box_layout(state()) if callable(state) else None)
 
         if self.video and i == 0:
             o = np.asarray(obs)
@@ -62,6 +60,15 @@ class Recorder:
             if i == len(self.states):
                 self.states.append([])
             self.states[i].append(state())
+
+
+def box_layout(state: dict):
+    """An arena state's boxes as floor-plan (x, z) pairs (PyBullet's x, y), sorted: a layout,
+    whatever the boxes' order; ``None`` for a state without boxes."""
+    import numpy as np
+
+    boxes = state.get("box_pos")
+    return None if boxes is None else sorted(np.round(np.asarray(boxes)[:, :2], 1).tolist())
 
 
 def layout_key(boxes) -> str:
