@@ -61,10 +61,11 @@ class LearnerNode(Node):
         if cfg.ros.diagnostics_period > 0:
             self.create_timer(cfg.ros.diagnostics_period, self._publish_diagnostics)
         if cfg.ros.update_timeout > 0:  # a lost source must not hold the update (BatchSession.tick)
-            self.create_timer(min(1.0, cfg.ros.update_timeout / 4), lambda: self.session.tick(time.monotonic()))
+            self.create_timer(min(1.0, cfg.ros.update_timeout / 4), self._tick)
         self._flush = self.create_timer(max(cfg.ros.batch_wait, 1e-4), lambda: self.session.flush(time.monotonic()))
         self._flush.cancel()
         self.exit_code = 0
+        self._unheard_reported: list[int] = []
         self.get_logger().info(
             f"{cfg.algo} on {cfg.env_id}: {self.n} slots, {cfg.total_frames} frames (at {self.learner.frames}), "
             f"model {type(self.learner.model).__name__}, run_dir {cfg.run_dir}"
@@ -114,6 +115,17 @@ class LearnerNode(Node):
     def _offer(self, k: int, step) -> None:
         if step is not None:
             self.session.offer(k, step, time.monotonic())
+
+    def _tick(self) -> None:
+        now = time.monotonic()
+        self.session.tick(now)
+        unheard = self.session.unheard(now)
+        if unheard and unheard != self._unheard_reported:
+            self.get_logger().warning(
+                f"the update waits for slots {unheard}: nothing heard from them since the start "
+                f"(is their sim_node running, with the same slot_prefix and ROS_DOMAIN_ID?)"
+            )
+        self._unheard_reported = unheard
 
     def _on_diagnostics(self, msg) -> None:
         """The replay node's status (rho, phi, |D_R|, |D_V|, success rate), for the run logger."""

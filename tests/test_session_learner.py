@@ -385,3 +385,20 @@ def test_real_learner_updates_without_a_slot_silent_for_update_timeout():
         never.offer(0, obs_step(env, 1, t), float(t))
         never.flush(t + 0.01)
     assert 0 in learner.held and never.tick(1e9) == [] and learner.updates == 0
+
+
+def test_a_slot_never_heard_holds_the_update_and_is_reported():
+    """A sim that starts late (a loaded machine) is waited for, not dropped from the first update."""
+    learner, env = real_learner(2, 3)
+    s = BatchSession(learner, 2, WAIT, FakePort(), now=0.0, update_timeout=5.0)
+    for t in range(4):
+        s.offer(0, obs_step(env, 1, t), float(t))
+        s.flush(t + 0.01)
+    assert 0 in learner.held and learner.updates == 0
+    assert s.unheard(4.9) == []  # not yet update_timeout since the start
+    assert s.tick(60.0) == [] and learner.updates == 0  # slot 1 never heard: still awaited
+    assert s.unheard(60.0) == [1]
+    for t in range(4):  # its 3 rows, and the step after them that the update holds
+        s.offer(1, obs_step(env, 2, t), 61.0 + t)
+        s.flush(61.01 + t)
+    assert learner.updates == 1 and not learner.held and s.unheard(70.0) == []

@@ -184,7 +184,7 @@ class RosConfig:
     batch_wait: float = 0.002
     """learner_node: wait up to this many seconds for the other slots' steps before a partial batch"""
     update_timeout: float = 10.0
-    """learner_node: update without slots silent this long (s; a lost sim machine), their rows dropped; 0: wait"""
+    """learner_node: update without slots silent this long after being heard (s; a lost sim machine); 0: wait"""
     resume: bool = False
     """replay_node, learner_node: continue from run_dir (the launcher sets it when it respawns them)"""
     train: bool = True
@@ -526,13 +526,13 @@ def params_document(cfg: Config) -> dict[str, Any]:
 
 def write_params_file(cfg: Config, path: str | Path, header: str = "") -> Path:
     """Write :func:`params_document` to ``path`` atomically; ``load_config(path)`` reads it back."""
+    from ppod_ros.io.files import atomic_write
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
     text = "".join(f"# {line}\n" for line in header.splitlines())
-    tmp.write_text(text + yaml.safe_dump(params_document(cfg), sort_keys=False, default_flow_style=None))
-    tmp.replace(path)
-    return path
+    text += yaml.safe_dump(params_document(cfg), sort_keys=False, default_flow_style=None)
+    return atomic_write(path, lambda f: f.write(text.encode()))
 
 
 def to_json(cfg: Config) -> str:

@@ -107,12 +107,14 @@ class BatchSession:
         update_timeout: float = 0.0,
     ):
         """``now``: the session's start, for ``steps_per_s`` (and the throughput clock before the first step).
-        ``update_timeout``: seconds of silence after which a slot no longer holds the update (0: never)."""
+        ``update_timeout``: seconds of silence after which a slot heard before no longer holds the
+        update (0: never). A slot never heard holds it: a sim that starts late is waited for, not
+        dropped from the first update (see :meth:`unheard`)."""
         self.learner = learner
         self.num_slots = int(num_slots)
         self.batch_wait = float(batch_wait)
         self.update_timeout = float(update_timeout)
-        self._heard = [now] * self.num_slots  # when each slot last offered a step
+        self._heard: list[float | None] = [None] * self.num_slots  # when each slot last offered a step
         self.out = out
         self.t0 = now
         self.t_first: float | None = None  # first step handed to the learner (throughput clock)
@@ -158,12 +160,17 @@ class BatchSession:
             self._act(now)
 
     def tick(self, now: float) -> list[int]:
-        """Called periodically: when slots are held for the update and every other slot has been
-        silent for ``update_timeout`` s, update without those; returns the slots left out."""
+        """Called periodically: when slots are held for the update and every other slot, heard
+        before, has been silent for ``update_timeout`` s, update without those; returns the slots
+        left out. A slot never heard is never left out."""
         held = self.learner.held
         if self.update_timeout <= 0 or not held:
             return []
-        quiet = [k for k in range(self.num_slots) if k not in held and now - self._heard[k] >= self.update_timeout]
+        quiet = [
+            k
+            for k in range(self.num_slots)
+            if k not in held and self._heard[k] is not None and now - self._heard[k] >= self.update_timeout
+        ]
         if len(quiet) + len(held) < self.num_slots:
             return []
         answers = self.learner.update_without(quiet)
@@ -175,6 +182,14 @@ class BatchSession:
         return quiet
 
     # -- queries ----------------------------------------------------------------------------------
+    def unheard(self, now: float) -> list[int]:
+        """Slots that hold the update although nothing has come from them since the session started
+        ``update_timeout`` s or more ago (a sim not started, or started with other slots): for the
+        host to report. Empty while nothing is held, or with ``update_timeout`` 0."""
+        if self.update_timeout <= 0 or not self.learner.held or now - self.t0 < self.update_timeout:
+            return []
+        return [k for k in range(self.num_slots) if self._heard[k] is None]
+
     @property
     def flush_deadline(self) -> float | None:
         """When the armed flush timer is due (``None``: not armed); for hosts that poll instead of a timer."""
