@@ -3,6 +3,7 @@
 
     .venv/bin/python bench/view_overhead.py                                   # one_box_easy_mini, 8 slots
     .venv/bin/python bench/view_overhead.py --window 60 --repeats 2 --pages 0 1 3
+    .venv/bin/python bench/view_overhead.py --client remote --pages 0 1 --executors single events --profile /tmp/vp
 
 One ``ppod launch`` runs the whole time (``ros.preview_hz`` 10 in every phase, so that the only
 difference is the view); the phases take turns on it, ``repeats`` rounds of ``--pages`` in order:
@@ -237,13 +238,17 @@ def read_ws(url: str, counts: Path) -> None:
     asyncio.run(run())
 
 
-def phase(args, frames: Frames, env: dict, tmp: Path, pages: int, tag: str) -> dict:
+def phase(args, frames: Frames, env: dict, tmp: Path, pages: int, tag: str, executor: str = "single") -> dict:
     view, drivers = None, []
     try:
         if pages:
             port = _free_port()
+            prof = []
+            if args.profile is not None:
+                prof = ["-m", "cProfile", "-o", str(Path(args.profile) / f"view_{tag}.prof")]
             view = Proc(
-                [sys.executable, "-m", "ppod_ros.tools.cli", "view", "--config", args.config, "--port", str(port)]
+                [sys.executable, *prof, "-m", "ppod_ros.tools.cli", "view", "--config", args.config]
+                + ["--port", str(port), "--executor", executor]
                 + [a for s in args.overrides for a in ("--set", s)],
                 env,
                 tmp / f"view_{tag}.log",
@@ -277,6 +282,8 @@ def phase(args, frames: Frames, env: dict, tmp: Path, pages: int, tag: str) -> d
         tile_hz = {k: (after.get(k, 0) - before.get(k, 0)) / (t1 - t0) for k in after}
         fps = frames.rate(t0, t1)
         out = {"pages": pages, "client": args.client if pages else None, "fps": fps, "window_s": round(t1 - t0, 1)}
+        if pages:
+            out["executor"] = executor
         if view is not None:
             out["view_cpu_pct"] = round(100 * (cpu1 - cpu0) / (t1 - t0), 1)  # of one core
             out["pages_cpu_pct"] = round(100 * (page_cpu1 - page_cpu0) / (t1 - t0), 1)  # all pages, of one core
@@ -284,7 +291,8 @@ def phase(args, frames: Frames, env: dict, tmp: Path, pages: int, tag: str) -> d
             out["tile_hz_min"] = round(min(tile_hz.values()), 2)
             out["tile_hz_mean"] = round(sum(tile_hz.values()) / len(tile_hz), 2)
         rate = f"{fps:.1f} frames/s" if fps is not None else "no frames measured"
-        print(f"  {tag}: {pages} page(s): {rate}" + (f", tiles >= {out['tile_hz_min']} Hz" if tile_hz else ""))
+        what = f"{pages} page(s), {executor}" if pages else "no view"
+        print(f"  {tag}: {what}: {rate}" + (f", tiles >= {out['tile_hz_min']} Hz" if tile_hz else ""))
         return out
     finally:
         for d in drivers:
@@ -309,6 +317,15 @@ def main() -> int:
         default="chromium",
         help="pages: headless Chromium here, or readers standing in for browsers on other machines",
     )
+    ap.add_argument(
+        "--executors",
+        nargs="+",
+        choices=("single", "events"),
+        default=["single"],
+        help="ppod view --executor: each phase with pages runs once per executor (summary keys N/EXECUTOR "
+        "when more than one)",
+    )
+    ap.add_argument("--profile", default=None, metavar="DIR", help="run each view under cProfile, DIR/view_<tag>.prof")
     ap.add_argument("--out", default=None, help="default: bench/results/view_overhead[_remote].json")
     ap.add_argument("--read-ws", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--counts", default=None, help=argparse.SUPPRESS)
@@ -316,6 +333,9 @@ def main() -> int:
     if args.read_ws:
         read_ws(args.read_ws, Path(args.counts))
         return 0
+    if args.profile is not None:
+        args.profile = str(Path(args.profile).resolve())
+        Path(args.profile).mkdir(parents=True, exist_ok=True)
     suffix = "" if args.client == "chromium" else "_remote"
     args.out = args.out or str(REPO / "bench" / "results" / f"view_overhead{suffix}.json")
     from ppod_ros.core.config import load_config
@@ -340,7 +360,9 @@ def main() -> int:
         frames.spin(args.warmup)
         for r in range(args.repeats):
             for pages in args.pages:
-                results.append({"round": r, **phase(args, frames, env, tmp, pages, f"r{r}p{pages}")})
+                for ex in args.executors if pages else ["single"]:
+                    tag = f"r{r}p{pages}" + (f"{ex}" if len(args.executors) > 1 and pages else "")
+                    results.append({"round": r, **phase(args, frames, env, tmp, pages, tag, ex)})
     finally:
         frames.close()
         launch.stop()
@@ -348,20 +370,24 @@ def main() -> int:
     ref = sum(base) / len(base) if base else None
     summary = {}
     for pages in args.pages:
-        vals = [x["fps"] for x in results if x["pages"] == pages and x["fps"]]
-        if vals:
+        for ex in args.executors if pages else [None]:
+            rows = [x for x in results if x["pages"] == pages and x.get("executor") == ex]
+            key = str(pages) if ex is None or len(args.executors) == 1 else f"{pages}/{ex}"
+            vals = [x["fps"] for x in rows if x["fps"]]
+            if not vals:
+                continue
             mean = sum(vals) / len(vals)
-            summary[str(pages)] = {
+            summary[key] = {
                 "fps_mean": round(mean, 2),
                 "relative": round(mean / ref, 4) if ref else None,
-                "tile_hz_min": min((x.get("tile_hz_min", 0) for x in results if x["pages"] == pages), default=None)
-                if pages
-                else None,
+                "tile_hz_min": min((x.get("tile_hz_min", 0) for x in rows), default=None) if pages else None,
             }
-            for key in ("view_cpu_pct", "pages_cpu_pct"):
-                cpu = [x[key] for x in results if x["pages"] == pages and key in x]
+            if ex is not None:
+                summary[key]["executor"] = ex
+            for name in ("view_cpu_pct", "pages_cpu_pct"):
+                cpu = [x[name] for x in rows if name in x]
                 if cpu:
-                    summary[str(pages)][key] = round(sum(cpu) / len(cpu), 1)
+                    summary[key][name] = round(sum(cpu) / len(cpu), 1)
     report = {
         "config": args.config,
         "client": args.client,

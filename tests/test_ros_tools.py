@@ -89,3 +89,24 @@ def test_topic_and_node_tools(node_procs, ros_node, ros_env, ros_domain):
     )
     assert r.returncode == 1 and "Unknown topic" in r.stderr
     assert sim.alive()
+
+
+@pytest.mark.parametrize("executor", ["single", "events"])
+def test_cli_session_executors_deliver_raw_messages_and_timers(ros_env, ros_domain, executor):
+    """``ppod view --executor``: both executors deliver a raw subscription's bytes and fire timers."""
+    from std_msgs.msg import Float64MultiArray
+
+    from ppod_ros.tools.topic_tools import CliSession
+
+    s = CliSession(ros_domain, node_name=f"_exec_{executor}", executor=executor)
+    try:
+        got, ticks = [], []
+        s.node.create_subscription(Float64MultiArray, "exec_probe", got.append, 10, raw=True)
+        pub = s.node.create_publisher(Float64MultiArray, "exec_probe", 10)
+        s.node.create_timer(0.02, lambda: (ticks.append(1), pub.publish(Float64MultiArray(data=[2.5]))))
+        s.wait_for(lambda: len(got) >= 3, 10.0)
+        assert len(ticks) >= 3 and len(got) >= 3 and all(isinstance(b, bytes) for b in got)
+    finally:
+        s.close()
+    with pytest.raises(ValueError, match="executor 'threads'"):
+        CliSession(ros_domain, executor="threads")

@@ -34,15 +34,21 @@ import time
 from collections import deque
 
 BUILTIN_TOPICS = ("/parameter_events", "/rosout")
+EXECUTORS = ("single", "events")  # CliSession's executor choices
 
 
 # --- session ------------------------------------------------------------------------------------
 class CliSession:
     """rclpy context + a node (hidden by default), with graph waits."""
 
-    def __init__(self, domain_id: int | None, node_name: str | None = None):
+    def __init__(self, domain_id: int | None, node_name: str | None = None, executor: str = "single"):
+        """``executor``: ``single`` (rclpy's ``SingleThreadedExecutor``) or ``events`` (rclpy's
+        ``experimental.EventsExecutor``, C++ event queues instead of a wait set rebuilt in Python on
+        every wake-up)."""
         from ppod_ros.ros.environment import apply_ros_defaults, effective_domain_id
 
+        if executor not in EXECUTORS:
+            raise ValueError(f"executor {executor!r}: one of {', '.join(EXECUTORS)}")
         apply_ros_defaults(domain_id)
         import rclpy
         from rclpy.context import Context
@@ -60,7 +66,12 @@ class CliSession:
             )
         else:
             self.node = rclpy.create_node(node_name, context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
+        if executor == "events":
+            from rclpy.experimental import EventsExecutor
+
+            self.executor = EventsExecutor(context=self.context)
+        else:
+            self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
 
     def spin(self, timeout: float) -> None:

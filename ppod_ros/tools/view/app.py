@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 from ppod_ros.core.config import add_set_argument
+from ppod_ros.tools.topic_tools import EXECUTORS
 
 LOOPBACK_NAMES = {"localhost", "ip6-localhost"}
 
@@ -77,6 +78,13 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--rate", type=float, default=10.0, help="tele-op: the held command is re-sent at this rate (Hz)")
     p.add_argument("--capture-timeout", type=float, default=30.0, help="capture: give up a wait after this (s)")
     p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: $ROS_DOMAIN_ID, else 0)")
+    p.add_argument(
+        "--executor",
+        choices=EXECUTORS,
+        default="single",
+        help="rclpy executor of the view's node: single (SingleThreadedExecutor, the default) or events "
+        "(rclpy's experimental EventsExecutor)",
+    )
     p.add_argument(
         "--foxglove",
         action="store_true",
@@ -143,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
             domain_id=args.domain_id,
             slot_prefix=args.slot_prefix,
             camera=args.camera,
+            executor=args.executor,
         )
     except ConfigError as exc:  # e.g. an env id that does not exist
         print(f"ppod view: {exc}", file=sys.stderr)

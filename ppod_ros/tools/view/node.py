@@ -66,6 +66,7 @@ class ViewNode:
         domain_id: int | None = None,
         slot_prefix: str = "env",
         camera: str = "auto",
+        executor: str = "single",
     ):
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import Twist
@@ -80,7 +81,7 @@ class ViewNode:
         self.prefix = cfg.ros.slot_prefix if cfg is not None else slot_prefix
         self.image_keys = IMAGE_KEYS[camera]
         model.camera.mode = camera
-        self.session = CliSession(domain_id, node_name="ppod_view")
+        self.session = CliSession(domain_id, node_name="ppod_view", executor=executor)
         self.node = self.session.node
         self.Twist, self.Image, self.Float64MultiArray = Twist, Image, Float64MultiArray
         self._deserialize = deserialize_message
