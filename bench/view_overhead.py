@@ -3,7 +3,7 @@
 
     .venv/bin/python bench/view_overhead.py                                   # one_box_easy_mini, 8 slots
     .venv/bin/python bench/view_overhead.py --window 60 --repeats 2 --pages 0 1 3
-    .venv/bin/python bench/view_overhead.py --client remote --pages 0 1 --executors single events --profile /tmp/vp
+    .venv/bin/python bench/view_overhead.py --client remote --pages 0 1 --executors rclpy events
 
 One ``ppod launch`` runs the whole time (``ros.preview_hz`` 10 in every phase, so that the only
 difference is the view); the phases take turns on it, ``repeats`` rounds of ``--pages`` in order:
@@ -238,7 +238,7 @@ def read_ws(url: str, counts: Path) -> None:
     asyncio.run(run())
 
 
-def phase(args, frames: Frames, env: dict, tmp: Path, pages: int, tag: str, executor: str = "single") -> dict:
+def phase(args, frames: Frames, env: dict, tmp: Path, pages: int, tag: str, executor: str = "events") -> dict:
     view, drivers = None, []
     try:
         if pages:
@@ -320,12 +320,18 @@ def main() -> int:
     ap.add_argument(
         "--executors",
         nargs="+",
-        choices=("single", "events"),
-        default=["single"],
+        choices=("rclpy", "events"),
+        default=["events"],
         help="ppod view --executor: each phase with pages runs once per executor (summary keys N/EXECUTOR "
         "when more than one)",
     )
-    ap.add_argument("--profile", default=None, metavar="DIR", help="run each view under cProfile, DIR/view_<tag>.prof")
+    ap.add_argument(
+        "--profile",
+        default=None,
+        metavar="DIR",
+        help="run each view under cProfile (its main thread: the ROS side, not the web thread), "
+        "DIR/view_<tag>.prof; needs --out (profiled speeds are not the view's)",
+    )
     ap.add_argument("--out", default=None, help="default: bench/results/view_overhead[_remote].json")
     ap.add_argument("--read-ws", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--counts", default=None, help=argparse.SUPPRESS)
@@ -333,7 +339,11 @@ def main() -> int:
     if args.read_ws:
         read_ws(args.read_ws, Path(args.counts))
         return 0
+    if len(set(args.executors)) != len(args.executors):
+        ap.error("--executors: each executor once")
     if args.profile is not None:
+        if args.out is None:
+            ap.error("--profile needs --out: a profiled run must not replace the saved results")
         args.profile = str(Path(args.profile).resolve())
         Path(args.profile).mkdir(parents=True, exist_ok=True)
     suffix = "" if args.client == "chromium" else "_remote"
@@ -360,8 +370,8 @@ def main() -> int:
         frames.spin(args.warmup)
         for r in range(args.repeats):
             for pages in args.pages:
-                for ex in args.executors if pages else ["single"]:
-                    tag = f"r{r}p{pages}" + (f"{ex}" if len(args.executors) > 1 and pages else "")
+                for ex in args.executors if pages else ["events"]:
+                    tag = f"r{r}p{pages}" + (f"_{ex}" if len(args.executors) > 1 and pages else "")
                     results.append({"round": r, **phase(args, frames, env, tmp, pages, tag, ex)})
     finally:
         frames.close()
@@ -393,6 +403,8 @@ def main() -> int:
         "client": args.client,
         "slots": args.slots,
         "overrides": sets,
+        "executors": args.executors,
+        "profile": args.profile,
         "window_s": args.window,
         "load_before": [round(x, 2) for x in load_before],
         "load_after": [round(x, 2) for x in os.getloadavg()],

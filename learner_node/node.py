@@ -45,7 +45,13 @@ class LearnerNode(Node):
         self.inputs = rc.StepDecoder(self.codec, self.action_spec, self.reject)
         self.encoded: dict[int, object] = {}  # slot -> the serialized action last published
         self.session = BatchSession(
-            self.learner, self.n, cfg.ros.batch_wait, self, now=time.monotonic(), update_timeout=cfg.ros.update_timeout
+            self.learner,
+            self.n,
+            cfg.ros.batch_wait,
+            self,
+            now=time.monotonic(),
+            update_timeout=cfg.ros.update_timeout,
+            unheard_timeout=cfg.ros.unheard_timeout,
         )
         p = cfg.ros.slot_prefix
         self.action_pub = {k: training_publisher(self, Float64MultiArray, p, k, "action") for k in range(self.n)}
@@ -123,7 +129,8 @@ class LearnerNode(Node):
         if unheard and unheard != self._unheard_reported:
             self.get_logger().warning(
                 f"the update waits for slots {unheard}: nothing heard from them since the start "
-                f"(is their sim_node running, with the same slot_prefix and ROS_DOMAIN_ID?)"
+                f"(is their sim_node running, with the same slot_prefix and ROS_DOMAIN_ID?); they are "
+                f"left out {self.cfg.ros.unheard_timeout:g} s after the start (ros.unheard_timeout)"
             )
         self._unheard_reported = unheard
 

@@ -29,8 +29,8 @@ OFFLINE = [name for name, a in ALGORITHMS.items() if not a.online]
 
 def _launch(node_procs, ros_domain, run_dir, *args):
     """``ppod launch`` of the small corridor config on the test's domain, with ``args`` added.
-    ``ros.update_timeout=0``: these tests count whole updates, and a slot that a loaded machine
-    starts more than 10 s late would otherwise be left out of them (seen once in CI)."""
+    ``ros.update_timeout=0``: these tests count whole updates, so no slot may ever be left out of
+    one, not even a slot that a loaded machine starts late or stalls for a while."""
     return ppod_launch(node_procs, CONFIG, ros_domain, run_dir, *args, sets=[*SMALL, "ros.update_timeout=0"])
 
 

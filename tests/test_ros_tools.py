@@ -91,9 +91,9 @@ def test_topic_and_node_tools(node_procs, ros_node, ros_env, ros_domain):
     assert sim.alive()
 
 
-@pytest.mark.parametrize("executor", ["single", "events"])
+@pytest.mark.parametrize("executor", ["rclpy", "events"])
 def test_cli_session_executors_deliver_raw_messages_and_timers(ros_env, ros_domain, executor):
-    """``ppod view --executor``: both executors deliver a raw subscription's bytes and fire timers."""
+    """``ppod view --executor``: each executor delivers a raw subscription's bytes and fires timers."""
     from std_msgs.msg import Float64MultiArray
 
     from ppod_ros.tools.topic_tools import CliSession

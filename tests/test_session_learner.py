@@ -390,15 +390,36 @@ def test_real_learner_updates_without_a_slot_silent_for_update_timeout():
 def test_a_slot_never_heard_holds_the_update_and_is_reported():
     """A sim that starts late (a loaded machine) is waited for, not dropped from the first update."""
     learner, env = real_learner(2, 3)
-    s = BatchSession(learner, 2, WAIT, FakePort(), now=0.0, update_timeout=5.0)
+    s = BatchSession(learner, 2, WAIT, FakePort(), now=0.0, update_timeout=5.0, unheard_timeout=60.0)
     for t in range(4):
         s.offer(0, obs_step(env, 1, t), float(t))
         s.flush(t + 0.01)
     assert 0 in learner.held and learner.updates == 0
     assert s.unheard(4.9) == []  # not yet update_timeout since the start
-    assert s.tick(60.0) == [] and learner.updates == 0  # slot 1 never heard: still awaited
-    assert s.unheard(60.0) == [1]
-    for t in range(4):  # its 3 rows, and the step after them that the update holds
-        s.offer(1, obs_step(env, 2, t), 61.0 + t)
-        s.flush(61.01 + t)
-    assert learner.updates == 1 and not learner.held and s.unheard(70.0) == []
+    assert s.tick(59.0) == [] and learner.updates == 0  # slot 1 never heard: still awaited
+    assert s.unheard(59.0) == [1]
+    s.offer(1, obs_step(env, 2, 0), 59.5)  # it comes up: heard now, not reported any more
+    assert s.unheard(59.6) == [] and 0 in learner.held
+    for t in range(1, 4):  # the rest of its 3 rows, and the step after them that the update holds
+        s.offer(1, obs_step(env, 2, t), 59.5 + t)
+        s.flush(59.51 + t)
+    assert learner.updates == 1 and not learner.held
+
+
+def test_a_slot_never_heard_is_left_out_after_unheard_timeout():
+    """A learner restarted while a sim machine is down must not wait for it for ever; a slot heard
+    and then silent is still left out after update_timeout."""
+    learner, env = real_learner(3, 3)
+    s = BatchSession(learner, 3, WAIT, FakePort(), now=0.0, update_timeout=5.0, unheard_timeout=30.0)
+    s.offer(2, obs_step(env, 3, 0), 0.0)  # slot 2 is heard once, then dies; slot 1 never comes
+    for t in range(4):
+        s.offer(0, obs_step(env, 1, t), float(t))
+        s.flush(t + 0.01)
+    assert s.tick(29.9) == [] and learner.updates == 0 and s.unheard(29.9) == [1]
+    assert s.tick(30.0) == [1, 2] and learner.updates == 1 and not learner.held
+    learner, env = real_learner(2, 3)
+    forever = BatchSession(learner, 2, WAIT, FakePort(), now=0.0, update_timeout=5.0)  # unheard_timeout 0
+    for t in range(4):
+        forever.offer(0, obs_step(env, 1, t), float(t))
+        forever.flush(t + 0.01)
+    assert forever.tick(1e9) == [] and learner.updates == 0 and forever.unheard(1e9) == [1]

@@ -185,6 +185,8 @@ class RosConfig:
     """learner_node: wait up to this many seconds for the other slots' steps before a partial batch"""
     update_timeout: float = 10.0
     """learner_node: update without slots silent this long after being heard (s; a lost sim machine); 0: wait"""
+    unheard_timeout: float = 60.0
+    """learner_node: a slot never heard holds the update this long from the start (s; a late sim); 0: for ever"""
     resume: bool = False
     """replay_node, learner_node: continue from run_dir (the launcher sets it when it respawns them)"""
     train: bool = True

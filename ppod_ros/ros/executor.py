@@ -21,17 +21,31 @@ from rclpy.executors import Executor, ExternalShutdownException, SingleThreadedE
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.timer import Timer
 
-EXECUTORS = ("lean", "rclpy")
+EXECUTORS = ("lean", "rclpy")  # what PPOD_ROS_EXECUTOR may choose for the nodes
+LOOP_EXECUTORS = ("rclpy", "events")  # for a loop of bounded spin_once calls whose entities change (ppod view)
 
 
-def make_executor(context: Context | None = None) -> Executor:
-    """The executor the nodes spin (``PPOD_ROS_EXECUTOR``: lean (default) or rclpy)."""
-    kind = os.environ.get("PPOD_ROS_EXECUTOR", "lean").lower() or "lean"
+def make_executor(context: Context | None = None, kind: str | None = None) -> Executor:
+    """The executor the nodes spin (``PPOD_ROS_EXECUTOR``: lean (default) or rclpy), or ``kind``.
+
+    ``kind`` may also be ``events``: rclpy's experimental ``EventsExecutor``. It is not offered to
+    the nodes (a node spinning it with ``rclpy.spin`` did not stop on SIGINT, docs/ros.md), only
+    to loops that call ``spin_once`` with a timeout and so return to Python between events. (A
+    :class:`LeanExecutor` keeps its entities' handles between re-checks: a node that destroys
+    subscriptions while it spins, as ``ppod view`` does, needs ``rclpy`` or ``events``.)"""
+    if kind is None:
+        kind = os.environ.get("PPOD_ROS_EXECUTOR", "lean").lower() or "lean"
+        if kind not in EXECUTORS:
+            raise ValueError(f"PPOD_ROS_EXECUTOR must be one of {', '.join(EXECUTORS)} (got '{kind}')")
     if kind == "rclpy":
         return SingleThreadedExecutor(context=context)
-    if kind != "lean":
-        raise ValueError(f"PPOD_ROS_EXECUTOR must be one of {', '.join(EXECUTORS)} (got '{kind}')")
-    return LeanExecutor(context=context)
+    if kind == "lean":
+        return LeanExecutor(context=context)
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor(context=context)
+    raise ValueError(f"executor must be one of lean, {', '.join(LOOP_EXECUTORS)} (got '{kind}')")
 
 
 class LeanExecutor(Executor):

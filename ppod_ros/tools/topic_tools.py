@@ -34,17 +34,17 @@ import time
 from collections import deque
 
 BUILTIN_TOPICS = ("/parameter_events", "/rosout")
-EXECUTORS = ("single", "events")  # CliSession's executor choices
+EXECUTORS = ("rclpy", "events")  # CliSession's executors (ppod_ros.ros.executor.LOOP_EXECUTORS)
 
 
 # --- session ------------------------------------------------------------------------------------
 class CliSession:
     """rclpy context + a node (hidden by default), with graph waits."""
 
-    def __init__(self, domain_id: int | None, node_name: str | None = None, executor: str = "single"):
-        """``executor``: ``single`` (rclpy's ``SingleThreadedExecutor``) or ``events`` (rclpy's
-        ``experimental.EventsExecutor``, C++ event queues instead of a wait set rebuilt in Python on
-        every wake-up)."""
+    def __init__(self, domain_id: int | None, node_name: str | None = None, executor: str = "rclpy"):
+        """``executor``: ``rclpy`` (its ``SingleThreadedExecutor``) or ``events`` (rclpy's
+        experimental ``EventsExecutor``: C++ event queues, no wait set rebuilt in Python on every
+        wake-up); see :func:`ppod_ros.ros.executor.make_executor`."""
         from ppod_ros.ros.environment import apply_ros_defaults, effective_domain_id
 
         if executor not in EXECUTORS:
@@ -52,8 +52,9 @@ class CliSession:
         apply_ros_defaults(domain_id)
         import rclpy
         from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
+
+        from ppod_ros.ros.executor import make_executor
 
         self.rclpy = rclpy
         self.context = Context()
@@ -66,12 +67,7 @@ class CliSession:
             )
         else:
             self.node = rclpy.create_node(node_name, context=self.context)
-        if executor == "events":
-            from rclpy.experimental import EventsExecutor
-
-            self.executor = EventsExecutor(context=self.context)
-        else:
-            self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor = make_executor(self.context, executor)
         self.executor.add_node(self.node)
 
     def spin(self, timeout: float) -> None:

@@ -22,8 +22,10 @@ A lost source. The update runs once every slot has its ``num_steps`` rows, so a 
 died (a sim machine that lost power) would hold it, and every other slot with it, forever.
 :meth:`BatchSession.tick` lets the learner update without the slots that have sent nothing for
 ``update_timeout`` seconds while others are held (:meth:`ppod_ros.algo.learner.Learner.update_without`);
-they rejoin with their next step. Silence counts from the session's start for a slot never heard,
-so a machine that has not come up yet does not hold the first updates either.
+they rejoin with their next step. A slot never heard is late rather than lost (a sim machine still
+starting, or a loaded one): it holds the update for up to ``unheard_timeout`` seconds from the
+session's start, and is then left out like a silent one (a learner restarted while a sim machine
+is down must not wait for it forever).
 
 Also: a step older than the slot's last one in the same episode is stale (a late re-publish) and
 dropped; a second step for a slot that already has one waiting forces the earlier one to be answered
@@ -105,15 +107,18 @@ class BatchSession:
         out: BatchPort,
         now: float,
         update_timeout: float = 0.0,
+        unheard_timeout: float = 0.0,
     ):
         """``now``: the session's start, for ``steps_per_s`` (and the throughput clock before the first step).
         ``update_timeout``: seconds of silence after which a slot heard before no longer holds the
-        update (0: never). A slot never heard holds it: a sim that starts late is waited for, not
-        dropped from the first update (see :meth:`unheard`)."""
+        update (0: never, and no slot is ever left out). ``unheard_timeout``: seconds from ``now``
+        for which a slot never heard holds it (0: for ever): a sim that starts late is waited for,
+        not dropped from the first update (see :meth:`unheard`)."""
         self.learner = learner
         self.num_slots = int(num_slots)
         self.batch_wait = float(batch_wait)
         self.update_timeout = float(update_timeout)
+        self.unheard_timeout = float(unheard_timeout)
         self._heard: list[float | None] = [None] * self.num_slots  # when each slot last offered a step
         self.out = out
         self.t0 = now
@@ -160,16 +165,17 @@ class BatchSession:
             self._act(now)
 
     def tick(self, now: float) -> list[int]:
-        """Called periodically: when slots are held for the update and every other slot, heard
-        before, has been silent for ``update_timeout`` s, update without those; returns the slots
-        left out. A slot never heard is never left out."""
+        """Called periodically: when slots are held for the update and every other slot has been
+        silent for ``update_timeout`` s since it was last heard (or, never heard, for
+        ``unheard_timeout`` s since the start), update without those; returns the slots left out."""
         held = self.learner.held
         if self.update_timeout <= 0 or not held:
             return []
+        given_up = self.unheard_timeout > 0 and now - self.t0 >= self.unheard_timeout
         quiet = [
             k
             for k in range(self.num_slots)
-            if k not in held and self._heard[k] is not None and now - self._heard[k] >= self.update_timeout
+            if k not in held and (given_up if self._heard[k] is None else now - self._heard[k] >= self.update_timeout)
         ]
         if len(quiet) + len(held) < self.num_slots:
             return []
@@ -184,8 +190,8 @@ class BatchSession:
     # -- queries ----------------------------------------------------------------------------------
     def unheard(self, now: float) -> list[int]:
         """Slots that hold the update although nothing has come from them since the session started
-        ``update_timeout`` s or more ago (a sim not started, or started with other slots): for the
-        host to report. Empty while nothing is held, or with ``update_timeout`` 0."""
+        ``update_timeout`` s or more ago (a sim not started yet, or one that is down): for the host
+        to report. Empty while nothing is held, or with ``update_timeout`` 0."""
         if self.update_timeout <= 0 or not self.learner.held or now - self.t0 < self.update_timeout:
             return []
         return [k for k in range(self.num_slots) if self._heard[k] is None]

@@ -81,9 +81,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--executor",
         choices=EXECUTORS,
-        default="single",
-        help="rclpy executor of the view's node: single (SingleThreadedExecutor, the default) or events "
-        "(rclpy's experimental EventsExecutor)",
+        default="events",
+        help="executor of the view's node: events (rclpy's experimental EventsExecutor, the default: "
+        "a third of the CPU, docs/view.md) or rclpy (its SingleThreadedExecutor)",
     )
     p.add_argument(
         "--foxglove",
