@@ -174,8 +174,8 @@ class BatchSession:
         given_up = self.unheard_timeout > 0 and now - self.t0 >= self.unheard_timeout
         quiet = [
             k
-            for k in range(self.num_slots)
-            if k not in held and (given_up if self._heard[k] is None else now - self._heard[k] >= self.update_timeout)
+            for k, heard in enumerate(self._heard)
+            if k not in held and (given_up if heard is None else now - heard >= self.update_timeout)
         ]
         if len(quiet) + len(held) < self.num_slots:
             return []
