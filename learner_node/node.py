@@ -71,7 +71,6 @@ class LearnerNode(Node):
         self._flush = self.create_timer(max(cfg.ros.batch_wait, 1e-4), lambda: self.session.flush(time.monotonic()))
         self._flush.cancel()
         self.exit_code = 0
-        self._unheard_reported: list[int] = []
         self.get_logger().info(
             f"{cfg.algo} on {cfg.env_id}: {self.n} slots, {cfg.total_frames} frames (at {self.learner.frames}), "
             f"model {type(self.learner.model).__name__}, run_dir {cfg.run_dir}"
@@ -125,14 +124,13 @@ class LearnerNode(Node):
     def _tick(self) -> None:
         now = time.monotonic()
         self.session.tick(now)
-        unheard = self.session.unheard(now)
-        if unheard and unheard != self._unheard_reported:
+        unheard = self.session.unheard_news(now)
+        if unheard:
             self.get_logger().warning(
                 f"the update waits for slots {unheard}: nothing heard from them since the start "
                 f"(is their sim_node running, with the same slot_prefix and ROS_DOMAIN_ID?); they are "
                 f"left out {self.cfg.ros.unheard_timeout:g} s after the start (ros.unheard_timeout)"
             )
-        self._unheard_reported = unheard
 
     def _on_diagnostics(self, msg) -> None:
         """The replay node's status (rho, phi, |D_R|, |D_V|, success rate), for the run logger."""

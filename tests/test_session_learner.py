@@ -398,6 +398,7 @@ def test_a_slot_never_heard_holds_the_update_and_is_reported():
     assert s.unheard(4.9) == []  # not yet update_timeout since the start
     assert s.tick(59.0) == [] and learner.updates == 0  # slot 1 never heard: still awaited
     assert s.unheard(59.0) == [1]
+    assert s.unheard_news(59.0) == [1] and s.unheard_news(59.1) == []  # reported once per change
     s.offer(1, obs_step(env, 2, 0), 59.5)  # it comes up: heard now, not reported any more
     assert s.unheard(59.6) == [] and 0 in learner.held
     for t in range(1, 4):  # the rest of its 3 rows, and the step after them that the update holds

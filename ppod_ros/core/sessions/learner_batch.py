@@ -120,6 +120,7 @@ class BatchSession:
         self.update_timeout = float(update_timeout)
         self.unheard_timeout = float(unheard_timeout)
         self._heard: list[float | None] = [None] * self.num_slots  # when each slot last offered a step
+        self._unheard_reported: list[int] = []  # unheard_news: the list last returned by unheard()
         self.out = out
         self.t0 = now
         self.t_first: float | None = None  # first step handed to the learner (throughput clock)
@@ -195,6 +196,14 @@ class BatchSession:
         if self.update_timeout <= 0 or not self.learner.held or now - self.t0 < self.update_timeout:
             return []
         return [k for k in range(self.num_slots) if self._heard[k] is None]
+
+    def unheard_news(self, now: float) -> list[int]:
+        """:meth:`unheard`, but only when it differs from the last call's (empty otherwise): what a
+        host logs, once per change."""
+        unheard = self.unheard(now)
+        news = unheard if unheard and unheard != self._unheard_reported else []
+        self._unheard_reported = unheard
+        return news
 
     @property
     def flush_deadline(self) -> float | None:
