@@ -14,6 +14,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "topic": ("ppod_ros.tools.topic_tools:topic_main", "list | info | echo | hz, like `ros2 topic`"),
     "node": ("ppod_ros.tools.topic_tools:node_main", "list running nodes, like `ros2 node list`"),
     "demos": ("ppod_ros.tools.demos:main", "make, inspect and check demonstration bags"),
+    "buffers": ("ppod_ros.tools.buffers:main", "list and draw what a run's D_R and D_V hold"),
     "arena": ("ppod_ros.envs.arena_tools:main", "render arena overviews, demo strips, trajectories"),
     "view": ("ppod_ros.tools.view.app:main", "watch and drive a running stack in a browser"),
 }

@@ -1,0 +1,174 @@
+"""``ppod buffers``: what a run's D_R and D_V hold, from its saved replay store.
+
+    ppod buffers RUN_DIR                      # one line per stored episode
+    ppod buffers RUN_DIR --out buffers.png    # and a picture: frames and V(s_t) of each episode
+    ppod buffers RUN_DIR --json               # the same table as JSON
+
+``RUN_DIR`` is a run folder of ``ppod train`` or ``ppod launch`` (its ``replay/`` subfolder), or a
+replay folder itself. Nothing is written there: the store is read as a resume would read it.
+
+Each line: the buffer, the entry's id, whether it is a demonstration, its length, return and
+success, the highest value the learner gave its states (D_V's priority, Eq. 3 of the paper), the
+step where that maximum lies, and the chance that the next D_V draw picks it. D_V is listed by
+priority, highest first; D_R in its FIFO order. The picture has one row per episode (D_V first,
+then D_R, at most ``--episodes`` of each): ``--frames`` observations evenly spaced over the
+episode, the frame at the highest value outlined in red (camera tasks), and V(s_t) over t.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ppod_ros.algo.replay.persistence import INDEX_NAME, load_store
+from ppod_ros.core.episode import Episode
+
+
+def replay_dir(path: Path) -> Path:
+    """The replay folder of a run folder, or ``path`` itself when it holds an index."""
+    path = Path(path)
+    for d in (path / "replay", path):
+        if (d / INDEX_NAME).is_file():
+            return d
+    raise FileNotFoundError(f"{path}: no saved replay store here (looked for {INDEX_NAME} in it and in its replay/)")
+
+
+def _row(buffer: str, id_: int, demo: bool, ep: Episode, prob: float | None) -> dict:
+    v = np.asarray(ep.values, dtype=np.float64)
+    finite = np.isfinite(v)
+    t_max = int(np.nanargmax(np.where(finite, v, -np.inf))) if finite.any() else None
+    return {
+        "buffer": buffer,
+        "id": int(id_),
+        "demo": bool(demo),
+        "length": len(ep),
+        "return": ep.ret,
+        "success": ep.success,
+        "max_value": float(v[t_max]) if t_max is not None else None,
+        "t_max_value": t_max,
+        "p_sample": prob,
+    }
+
+
+def buffer_table(store) -> list[dict]:
+    """One row per stored episode: D_V by priority (highest first), then D_R in FIFO order."""
+    dv = list(zip(store.dv_ids(), store.dv_episodes(), store.dv_probabilities()))
+    rows = [_row("D_V", i, False, ep, float(p)) for i, ep, p in dv]
+    rows.sort(key=lambda r: -math.inf if r["max_value"] is None else r["max_value"], reverse=True)
+    n = len(store.dr_ids())
+    rows += [_row("D_R", i, store.is_demo(i), ep, 1.0 / n) for i, ep in zip(store.dr_ids(), store.dr_episodes())]
+    return rows
+
+
+def _fmt(x, spec: str) -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def format_table(rows: list[dict], stats: dict) -> str:
+    head = (
+        f"rho {stats['rho']:.3f}  phi {stats['phi']:.3f}  |D_R| {stats['dr_size']}  |D_V| {stats['dv_size']} "
+        f"(capacity {stats['dv_capacity']})  successes {stats['n_successes']}  demos {stats['n_demos']}"
+    )
+    lines = [
+        head,
+        f"{'buffer':6} {'id':>7} {'source':6} {'length':>6} {'return':>8} {'max V':>7} {'at t':>5} {'P(next)':>8}",
+    ]
+    for r in rows:
+        lines.append(
+            f"{r['buffer']:6} {r['id']:>7} {'demo' if r['demo'] else 'live':6} {r['length']:>6} "
+            f"{r['return']:>8.3f} {_fmt(r['max_value'], '7.3f'):>7} {_fmt(r['t_max_value'], 'd'):>5} "
+            f"{_fmt(r['p_sample'], '8.3f'):>8}"
+        )
+    return "\n".join(lines)
+
+
+def draw(store, rows: list[dict], out: Path, frames: int = 8, episodes: int = 10) -> Path:
+    """One row per episode (at most ``episodes`` of each buffer): frames and V(s_t)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shown = [r for r in rows if r["buffer"] == "D_V"][:episodes] + [r for r in rows if r["buffer"] == "D_R"][-episodes:]
+    if not shown:
+        raise ValueError("both buffers are empty: nothing to draw")
+    eps = {r["id"]: store.get(r["id"]) for r in shown}
+    image = all(e is not None and e.obs.ndim == 4 for e in eps.values())
+    cols = frames + 3 if image else 1
+    fig = plt.figure(figsize=(1.3 * cols if image else 8, 1.4 * len(shown)), layout="constrained")
+    grid = fig.add_gridspec(len(shown), cols)
+    for k, r in enumerate(shown):
+        ep = eps[r["id"]]
+        label = f"{r['buffer']} {r['id']}{' demo' if r['demo'] else ''}\nT={r['length']} R={r['return']:.2f}"
+        if image:
+            idx = np.unique(np.linspace(0, len(ep.obs) - 1, frames).round().astype(int))
+            for j, t in enumerate(idx):
+                ax = fig.add_subplot(grid[k, j])
+                ax.imshow(ep.obs[t])
+                ax.set_xticks([]), ax.set_yticks([])
+                ax.set_xlabel(f"t={t}", fontsize=6, labelpad=1)
+                if j == 0:
+                    ax.set_ylabel(label, fontsize=6)
+            if r["t_max_value"] is not None:
+                ax = fig.add_subplot(grid[k, frames])
+                ax.imshow(ep.obs[r["t_max_value"]])
+                ax.set_xticks([]), ax.set_yticks([])
+                for s in ax.spines.values():
+                    s.set_color("red")
+                    s.set_linewidth(2)
+                ax.set_xlabel(f"max V at t={r['t_max_value']}", fontsize=6, labelpad=1)
+            ax = fig.add_subplot(grid[k, frames + 1 :])
+        else:
+            ax = fig.add_subplot(grid[k, 0])
+            ax.set_ylabel(label, fontsize=6)
+        ax.plot(np.arange(len(ep.values)), ep.values, lw=0.8)
+        if r["t_max_value"] is not None:
+            ax.axvline(r["t_max_value"], color="red", lw=0.6)
+        ax.tick_params(labelsize=5)
+        ax.set_title("V(s_t)", fontsize=6, pad=1)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="ppod buffers", description=__doc__.split("\n")[0])
+    ap.add_argument("run_dir", type=Path, help="a run folder (its replay/) or a replay folder")
+    ap.add_argument("--out", type=Path, help="also draw the episodes to this PNG")
+    ap.add_argument("--frames", type=int, default=8, help="frames per episode in the picture (8)")
+    ap.add_argument("--episodes", type=int, default=10, help="episodes of each buffer in the picture (10)")
+    ap.add_argument("--json", action="store_true", help="print the table as JSON")
+    args = ap.parse_args(argv)
+    if args.frames < 1 or args.episodes < 1:
+        print("ppod buffers: --frames and --episodes must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        store = load_store(replay_dir(args.run_dir))
+    except (FileNotFoundError, ValueError) as exc:
+        print(f"ppod buffers: {exc}", file=sys.stderr)
+        return 2
+    for problem in store.load_problems:
+        print(f"ppod buffers: skipped {problem}", file=sys.stderr)
+    rows = buffer_table(store)
+    stats = store.stats()
+    if args.json:
+        print(json.dumps({"stats": stats, "episodes": rows}, indent=1))
+    else:
+        print(format_table(rows, stats))
+    if args.out is not None:
+        try:
+            print(f"drawn: {draw(store, rows, args.out, args.frames, args.episodes)}", file=sys.stderr)
+        except ValueError as exc:
+            print(f"ppod buffers: {exc}", file=sys.stderr)
+            return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
