@@ -1,6 +1,7 @@
 """Actor-critic models: shapes, SB3-equivalent MLP, distribution maths, GRU masking, replay exactness."""
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -228,6 +229,19 @@ def test_masked_gru_float32_matches_nn_gru_to_round_off():
     ref_out, _ = _gru_reference(gru, x, h0, masks)
     out, _ = masked_gru(gru, x, h0, masks)
     assert (out - ref_out).abs().max() < 1e-5
+
+
+def test_masked_gru_saturated_gates_match_nn_gru_without_overflow_warnings():
+    # inputs of +-1000 drive exp(-x) of the sigmoid past float32's range (x < -88)
+    gru = torch.nn.GRU(4, 3)
+    x = torch.tensor([[[1000.0, -1000.0, 500.0, -500.0]], [[-1000.0, 1000.0, -500.0, 500.0]]]).expand(2, 2, 4)
+    h0 = torch.randn(2, 3)
+    masks = torch.ones(2, 2)
+    ref_out, _ = _gru_reference(gru, x, h0, masks)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out, _ = masked_gru(gru, x, h0, masks)
+    assert torch.isfinite(out).all() and (out - ref_out).abs().max() < 1e-5
 
 
 def test_cnn_in_chunks_gives_the_same_features_as_one_pass():

@@ -293,23 +293,25 @@ class _MaskedGRU(torch.autograd.Function):
         hm_all, r_all, z_all, n_all, hn_all = saved
         out = np.empty((T, N, H), dtype=gi.dtype)
         h = h0.detach().numpy()
-        for t in range(T):
-            hm = np.multiply(h, m[t], out=hm_all[t])
-            gh = hm @ w_hh_t
-            gh += b_hh_
-            rz = gi[t, :, : 2 * H] + gh[:, : 2 * H]
-            np.negative(rz, out=rz)
-            np.exp(rz, out=rz)
-            rz += 1.0
-            np.reciprocal(rz, out=rz)  # sigmoid
-            r, z = rz[:, :H], rz[:, H:]
-            r_all[t], z_all[t], hn_all[t] = r, z, gh[:, 2 * H :]
-            n = np.multiply(r, gh[:, 2 * H :], out=n_all[t])
-            n += gi[t, :, 2 * H :]
-            np.tanh(n, out=n)
-            h = np.subtract(hm, n, out=out[t])
-            h *= z
-            h += n
+        # exp(-x) overflows to inf for x < -88 (float32): 1 / (1 + inf) = 0 is the sigmoid's limit
+        with np.errstate(over="ignore"):
+            for t in range(T):
+                hm = np.multiply(h, m[t], out=hm_all[t])
+                gh = hm @ w_hh_t
+                gh += b_hh_
+                rz = gi[t, :, : 2 * H] + gh[:, : 2 * H]
+                np.negative(rz, out=rz)
+                np.exp(rz, out=rz)
+                rz += 1.0
+                np.reciprocal(rz, out=rz)  # sigmoid
+                r, z = rz[:, :H], rz[:, H:]
+                r_all[t], z_all[t], hn_all[t] = r, z, gh[:, 2 * H :]
+                n = np.multiply(r, gh[:, 2 * H :], out=n_all[t])
+                n += gi[t, :, 2 * H :]
+                np.tanh(n, out=n)
+                h = np.subtract(hm, n, out=out[t])
+                h *= z
+                h += n
         out_t, saved_t = torch.from_numpy(out), torch.from_numpy(saved)
         ctx.save_for_backward(x, masks, w_ih, w_hh, saved_t)
         return out_t, out_t[-1].clone()
