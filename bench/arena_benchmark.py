@@ -19,7 +19,8 @@ at several snapshots and at the end (the paper's Figure S1), with a GIF of one f
 
 Per update the history records the success rate over the last 100 live episodes, the mean return
 and length, rho, phi, |D_R|, |D_V|, the replay share of the frames, the entropy and the critic's
-max V on the demonstration's states. ``OUT/<method>_s<seed>.json`` holds each run's curve,
+max V on the demonstration's states, and the training's wall time (``time``, carried over the
+sittings; ``wall_s`` is its last value). ``OUT/<method>_s<seed>.json`` holds each run's curve,
 ``OUT/summary.json`` per method ``final_success`` (a list, one per seed), ``frames``,
 ``frames_to_0.5``, ``frames_to_0.9`` and ``best_success``, and ``OUT/success.png`` the
 mean/min/max success over seeds. Run it alone on the machine: the load average at the start
@@ -45,7 +46,7 @@ sys.path.insert(0, str(ROOT))
 from ppod_ros.experiment import REPLAY_KEYS  # noqa: E402  (the run logger's own list)
 
 METHODS = {"ppod": [], "ppo": ["algo=ppo"], "ppo_bc": ["algo=ppo_bc"], "bc": ["algo=bc"]}
-KEYS = ("frames", *REPLAY_KEYS, "entropy", "fps")  # what the history keeps of each update's row
+KEYS = ("frames", "time", *REPLAY_KEYS, "entropy", "fps")  # what the history keeps of each update's row
 
 
 def load() -> str:
@@ -94,6 +95,8 @@ def run_one(
         "final_success": summary.get("success_rate"),
         "final_return": summary.get("mean_return"),
         "wall_s_last_sitting": time.perf_counter() - t0,
+        # the training's wall time over every sitting (the history's time goes on over a resume)
+        "wall_s": history[-1].get("time") if history else None,
         "load_avg": {"start": load0, "end": load()},
         "command": " ".join(cmd),
         "history": [{k: h.get(k) for k in KEYS if k in h} for h in history],

@@ -380,6 +380,8 @@ class RunLogger:
         self.log_updates = log_updates
         self.history: list[dict] = []
         self.t0 = time.monotonic()
+        # a resumed run's rows go on from the restored history's last time (set at the first row)
+        self._time_base: float | None = None
         self._snapshot_at: int | None = None  # the next snapshot's frame count (set at the first update)
         exp.run_dir.mkdir(parents=True, exist_ok=True)
         self.writer = None
@@ -389,12 +391,16 @@ class RunLogger:
             self.writer = SummaryWriter(str(exp.run_dir / "tb"))
 
     def record(self, learner: Learner, replay_stats: dict[str, Any]) -> dict[str, Any]:
-        """Call from ``learner.on_update``; returns the row."""
+        """Call from ``learner.on_update``; returns the row. ``time`` is the training's wall time
+        in seconds, carried over the sittings of a resumed run (the restored history's last time
+        plus this sitting's)."""
+        if self._time_base is None:
+            self._time_base = float(self.history[-1].get("time", 0.0)) if self.history else 0.0
         row: dict[str, Any] = {
             "update": learner.updates,
             "frames": learner.frames,
             "fps": learner.fps,
-            "time": time.monotonic() - self.t0,
+            "time": self._time_base + time.monotonic() - self.t0,
         }
         row.update({k: float(replay_stats[k]) for k in REPLAY_KEYS if k in replay_stats})
         row.update({k: float(v) for k, v in learner.last_update_stats.items()})

@@ -235,3 +235,21 @@ def test_update_threads_auto_is_every_core_for_camera_tasks_and_the_acting_count
     assert update_threads(load_config(None), img) == os.cpu_count()
     assert update_threads(load_config(None), vec) is None
     assert update_threads(load_config(None, ["torch_update_threads=3"]), vec) == 3
+
+
+def test_the_history_time_goes_on_over_the_sittings_of_a_resumed_run(tmp_path):
+    """A resumed run's rows continue the restored history's wall time instead of starting at 0."""
+    import time
+    from types import SimpleNamespace
+
+    exp = build(_cfg(tmp_path, "ppo"))
+    learner = SimpleNamespace(updates=8, frames=2048, fps=100.0, last_update_stats={})
+    fresh = exp.run_logger()
+    assert 0 <= fresh.record(learner, {})["time"] < 60
+    resumed = exp.run_logger()
+    resumed.history.extend([{"update": 6, "time": 900.0}, {"update": 7, "time": 1000.0}])  # as a checkpoint restores
+    t0 = time.monotonic()
+    first = resumed.record(learner, {})["time"]
+    assert 1000.0 <= first <= 1000.0 + (time.monotonic() - resumed.t0)
+    assert first < resumed.record(learner, {})["time"] <= 1000.0 + (time.monotonic() - resumed.t0)
+    assert time.monotonic() - t0 < 60
