@@ -20,7 +20,7 @@ at several snapshots and at the end (the paper's Figure S1), with a GIF of one f
 Per update the history records the success rate over the last 100 live episodes, the mean return
 and length, rho, phi, |D_R|, |D_V|, the replay share of the frames, the entropy and the critic's
 max V on the demonstration's states, and the training's wall time (``time``, carried over the
-sittings; ``wall_s`` is its last value). ``OUT/<method>_s<seed>.json`` holds each run's curve,
+sittings; ``train_time_s`` is its value at the last update). ``OUT/<method>_s<seed>.json`` holds each run's curve,
 ``OUT/summary.json`` per method ``final_success`` (a list, one per seed), ``frames``,
 ``frames_to_0.5``, ``frames_to_0.9`` and ``best_success``, and ``OUT/success.png`` the
 mean/min/max success over seeds. Run it alone on the machine: the load average at the start
@@ -95,8 +95,9 @@ def run_one(
         "final_success": summary.get("success_rate"),
         "final_return": summary.get("mean_return"),
         "wall_s_last_sitting": time.perf_counter() - t0,
-        # the training's wall time over every sitting (the history's time goes on over a resume)
-        "wall_s": history[-1].get("time") if history else None,
+        # the training's wall time to the last update, over every sitting (the history's time goes
+        # on over a resume; in runs begun before 2026-12-19 it restarted at each sitting)
+        "train_time_s": history[-1].get("time") if history else None,
         "load_avg": {"start": load0, "end": load()},
         "command": " ".join(cmd),
         "history": [{k: h.get(k) for k in KEYS if k in h} for h in history],

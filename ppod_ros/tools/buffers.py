@@ -7,12 +7,19 @@
 ``RUN_DIR`` is a run folder of ``ppod train`` or ``ppod launch`` (its ``replay/`` subfolder), or a
 replay folder itself. Nothing is written there: the store is read as a resume would read it.
 
-Each line: the buffer, the entry's id, whether it is a demonstration, its length, return and
-success, the highest value the learner gave its states (D_V's priority, Eq. 3 of the paper), the
-step where that maximum lies, and the chance that the next D_V draw picks it. D_V is listed by
-priority, highest first; D_R in its FIFO order. The picture has one row per episode (D_V first,
-then D_R, at most ``--episodes`` of each): ``--frames`` observations evenly spaced over the
-episode, the frame at the highest value outlined in red (camera tasks), and V(s_t) over t.
+Each line: the buffer, the entry's id, whether it is a demonstration, its length and return, the
+highest value the learner gave its states (D_V's priority, Eq. 3 of the paper) and the step where
+that maximum lies, the chance that a draw from its buffer picks it (P(i) of Eq. 2 in D_V, uniform
+in D_R), and the chance that the next episode started is this one (that times rho or phi). D_V is
+listed by priority, highest first; D_R in its FIFO order, oldest first. The picture has one row
+per episode, the ``--episodes`` highest-priority D_V entries and then the ``--episodes`` newest of
+D_R: ``--frames`` observations evenly spaced over the episode, the frame at the highest value
+outlined in red (camera tasks), and V(s_t) over t.
+
+Every stored episode is read whole, frames included: about 0.3 GB for a full store of the reduced
+arenas (101 episodes of up to 250 frames at 64x64), about 2 GB for the full arenas. Reading a
+store while its run saves can find a bag that the save has just replaced: the store is then read
+again (three tries), and a table that still misses entries says so.
 """
 
 from __future__ import annotations
@@ -28,6 +35,8 @@ import numpy as np
 from ppod_ros.algo.replay.persistence import INDEX_NAME, load_store
 from ppod_ros.core.episode import Episode
 
+TRIES = 3
+
 
 def replay_dir(path: Path) -> Path:
     """The replay folder of a run folder, or ``path`` itself when it holds an index."""
@@ -38,10 +47,20 @@ def replay_dir(path: Path) -> Path:
     raise FileNotFoundError(f"{path}: no saved replay store here (looked for {INDEX_NAME} in it and in its replay/)")
 
 
-def _row(buffer: str, id_: int, demo: bool, ep: Episode, prob: float | None) -> dict:
+def read_store(directory: Path):
+    """The saved store, read again (up to :data:`TRIES` times) while a concurrent save makes bags
+    go missing; the last try's ``load_problems`` say what is still left out."""
+    for _ in range(TRIES):
+        store = load_store(directory)
+        if not store.load_problems:
+            break
+    return store
+
+
+def _row(buffer: str, id_: int, demo: bool, ep: Episode, p_in_buffer: float, p_buffer: float) -> dict:
     v = np.asarray(ep.values, dtype=np.float64)
     finite = np.isfinite(v)
-    t_max = int(np.nanargmax(np.where(finite, v, -np.inf))) if finite.any() else None
+    t_max = int(np.argmax(np.where(finite, v, -np.inf))) if finite.any() else None
     return {
         "buffer": buffer,
         "id": int(id_),
@@ -51,18 +70,32 @@ def _row(buffer: str, id_: int, demo: bool, ep: Episode, prob: float | None) -> 
         "success": ep.success,
         "max_value": float(v[t_max]) if t_max is not None else None,
         "t_max_value": t_max,
-        "p_sample": prob,
+        "p_in_buffer": p_in_buffer,
+        "p_next": p_buffer * p_in_buffer,
     }
 
 
 def buffer_table(store) -> list[dict]:
     """One row per stored episode: D_V by priority (highest first), then D_R in FIFO order."""
-    dv = list(zip(store.dv_ids(), store.dv_episodes(), store.dv_probabilities()))
-    rows = [_row("D_V", i, False, ep, float(p)) for i, ep, p in dv]
+    src = store.source_probabilities()
+    dv = zip(store.dv_ids(), store.dv_episodes(), store.dv_probabilities())
+    rows = [_row("D_V", i, False, ep, float(p), src["dv"]) for i, ep, p in dv]
     rows.sort(key=lambda r: -math.inf if r["max_value"] is None else r["max_value"], reverse=True)
     n = len(store.dr_ids())
-    rows += [_row("D_R", i, store.is_demo(i), ep, 1.0 / n) for i, ep in zip(store.dr_ids(), store.dr_episodes())]
+    dr = zip(store.dr_ids(), store.dr_episodes())
+    rows += [_row("D_R", i, store.is_demo(i), ep, 1.0 / n, src["dr"]) for i, ep in dr]
     return rows
+
+
+def _finite(x):
+    """JSON has no NaN: non-finite floats become null."""
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_finite(v) for v in x]
+    return x
 
 
 def _fmt(x, spec: str) -> str:
@@ -74,21 +107,20 @@ def format_table(rows: list[dict], stats: dict) -> str:
         f"rho {stats['rho']:.3f}  phi {stats['phi']:.3f}  |D_R| {stats['dr_size']}  |D_V| {stats['dv_size']} "
         f"(capacity {stats['dv_capacity']})  successes {stats['n_successes']}  demos {stats['n_demos']}"
     )
-    lines = [
-        head,
-        f"{'buffer':6} {'id':>7} {'source':6} {'length':>6} {'return':>8} {'max V':>7} {'at t':>5} {'P(next)':>8}",
-    ]
+    cols = f"{'buffer':6} {'id':>7} {'source':6} {'length':>6} {'return':>8} {'max V':>7} {'at t':>5}"
+    lines = [head, f"{cols} {'P(buf)':>7} {'P(next)':>8}"]
     for r in rows:
         lines.append(
             f"{r['buffer']:6} {r['id']:>7} {'demo' if r['demo'] else 'live':6} {r['length']:>6} "
             f"{r['return']:>8.3f} {_fmt(r['max_value'], '7.3f'):>7} {_fmt(r['t_max_value'], 'd'):>5} "
-            f"{_fmt(r['p_sample'], '8.3f'):>8}"
+            f"{r['p_in_buffer']:>7.3f} {r['p_next']:>8.4f}"
         )
     return "\n".join(lines)
 
 
 def draw(store, rows: list[dict], out: Path, frames: int = 8, episodes: int = 10) -> Path:
-    """One row per episode (at most ``episodes`` of each buffer): frames and V(s_t)."""
+    """One row per episode, the ``episodes`` first D_V rows (the highest priorities) and the
+    ``episodes`` last D_R rows (the newest): frames and V(s_t)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -149,16 +181,18 @@ def main(argv: list[str] | None = None) -> int:
         print("ppod buffers: --frames and --episodes must be at least 1", file=sys.stderr)
         return 2
     try:
-        store = load_store(replay_dir(args.run_dir))
+        store = read_store(replay_dir(args.run_dir))
     except (FileNotFoundError, ValueError) as exc:
         print(f"ppod buffers: {exc}", file=sys.stderr)
         return 2
     for problem in store.load_problems:
         print(f"ppod buffers: skipped {problem}", file=sys.stderr)
+    if store.load_problems:
+        print(f"ppod buffers: {len(store.load_problems)} entries are missing from the table", file=sys.stderr)
     rows = buffer_table(store)
     stats = store.stats()
     if args.json:
-        print(json.dumps({"stats": stats, "episodes": rows}, indent=1))
+        print(json.dumps(_finite({"stats": stats, "episodes": rows, "partial": bool(store.load_problems)}), indent=1))
     else:
         print(format_table(rows, stats))
     if args.out is not None:
