@@ -15,7 +15,8 @@ Every run keeps its policy every ``--snapshot-every`` frames (``log.snapshot_eve
 mean and median length against the demonstration's), and the paths of its live episodes are drawn
 at several snapshots and at the end (the paper's Figure S1), with a GIF of one final episode:
 ``OUT/eval_<method>_s<seed>.json``, ``OUT/paths_<method>_s<seed>_<frames>.png``,
-``OUT/episode_<method>_s<seed>.gif``; ``summary.json`` gets ``eval_success`` and lengths.
+``OUT/episode_<method>_s<seed>.gif``, and what D_R and D_V held at those snapshots (``ppod buffers``:
+``OUT/buffers_<method>_s<seed>_<frames>.png``); ``summary.json`` gets ``eval_success`` and lengths.
 
 Per update the history records the success rate over the last 100 live episodes, the mean return
 and length, rho, phi, |D_R|, |D_V|, the replay share of the frames, the entropy and the critic's
@@ -116,6 +117,7 @@ def evaluate_run(task: str, method: str, seed: int, out: Path, episodes: int = 5
     end, and a GIF of one final episode (all through ``ppod eval``)."""
     from ppod_ros.core.config import load_config
     from ppod_ros.io.bags import read_episode
+    from ppod_ros.tools.buffers import buffer_table, draw, read_store
     from ppod_ros.tools.evaluate import evaluate
 
     run_dir = out / "runs" / f"{method}_s{seed}"
@@ -131,6 +133,10 @@ def evaluate_run(task: str, method: str, seed: int, out: Path, episodes: int = 5
         for i in np.unique(np.linspace(0, len(snaps) - 1, points).round().astype(int)):
             f = int(snaps[i].stem.split("_")[1])
             evaluate(run_dir, 10, 10_000, weights=snaps[i], trajectory=out / f"paths_{method}_s{seed}_{f:07d}.png")
+            kept = run_dir / "snapshots" / f"replay_{f:09d}"
+            if kept.is_dir():  # what D_R and D_V held then (``ppod buffers``)
+                store = read_store(kept)
+                draw(store, buffer_table(store), out / f"buffers_{method}_s{seed}_{f:07d}.png", episodes=6)
     demo_dir = Path(load_config(ROOT / "config" / f"{task}.yaml").demo_dir)
     demos = sorted((demo_dir if demo_dir.is_absolute() else ROOT / demo_dir).glob("*.mcap"))
     episodes_shown = [read_episode(p) for p in demos]

@@ -299,8 +299,13 @@ class Experiment:
             learner.reward_transform.load_state_dict(state["gail"])
         return state
 
-    def run_logger(self, save_checkpoint: Callable[[], Any] | None = None, log_updates: bool = False) -> RunLogger:
-        return RunLogger(self, save_checkpoint=save_checkpoint, log_updates=log_updates)
+    def run_logger(
+        self,
+        save_checkpoint: Callable[[], Any] | None = None,
+        log_updates: bool = False,
+        on_snapshot: Callable[[Path, int], Any] | None = None,
+    ) -> RunLogger:
+        return RunLogger(self, save_checkpoint=save_checkpoint, log_updates=log_updates, on_snapshot=on_snapshot)
 
     # -- paths ---------------------------------------------------------------------------------
     @property
@@ -373,8 +378,15 @@ class RunLogger:
     ``log.snapshot_every`` frames in ``run_dir/snapshots/model_<frames>.pt`` (what the policy did
     at several points of training, for ``ppod eval --weights``); ``run_dir/summary.json`` at the end."""
 
-    def __init__(self, exp: Experiment, save_checkpoint: Callable[[], Any] | None = None, log_updates: bool = False):
+    def __init__(
+        self,
+        exp: Experiment,
+        save_checkpoint: Callable[[], Any] | None = None,
+        log_updates: bool = False,
+        on_snapshot: Callable[[Path, int], Any] | None = None,
+    ):
         self.exp = exp
+        self.on_snapshot = on_snapshot  # called (snapshots folder, frames) after each policy snapshot
         self.cfg = exp.cfg.log
         self.save_checkpoint = save_checkpoint
         self.log_updates = log_updates
@@ -435,6 +447,8 @@ class RunLogger:
         d.mkdir(exist_ok=True)
         snapshot = {"model": learner.model.state_dict(), "frames": learner.frames, "updates": learner.updates}
         atomic_write(d / f"model_{learner.frames:09d}.pt", lambda f: torch.save(snapshot, f))
+        if self.on_snapshot is not None:
+            self.on_snapshot(d, learner.frames)
         self._snapshot_at = learner.frames // every * every + every
 
     def write_summary(self, summary: dict[str, Any]) -> Path:

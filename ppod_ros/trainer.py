@@ -27,6 +27,7 @@ from gymnasium.utils import EzPickle
 from ppod_ros.algo.bc import demo_sequences, max_value_on
 from ppod_ros.algo.checkpoint import set_rng_state
 from ppod_ros.algo.learner import Learner
+from ppod_ros.algo.replay.persistence import save_store
 from ppod_ros.algo.sources import LiveSlot, ReplaySlot, live_seeds
 from ppod_ros.core.config import (
     Config,
@@ -71,7 +72,7 @@ class Trainer:
         # inside the update the learner has answered steps the loop has not passed on yet, and a
         # world pickled there would resume with steps the learner already answered.
         self._checkpoint_due = False
-        self.logger = self.exp.run_logger(save_checkpoint=self._request_checkpoint)
+        self.logger = self.exp.run_logger(save_checkpoint=self._request_checkpoint, on_snapshot=self._snapshot_store)
         self._progress = None
 
     # -- episodes ---------------------------------------------------------------------------
@@ -215,6 +216,13 @@ class Trainer:
             self.pool.close()
 
     # -- checkpoints ------------------------------------------------------------------------
+    def _snapshot_store(self, folder: Path, frames: int) -> None:
+        """D_R and D_V as they stand at a policy snapshot, in ``folder/replay_<frames>`` for
+        ``ppod buffers``; bags the run's own store has written are hard-linked, not copied. Not
+        read by ``--resume``, which takes the store saved with the checkpoint."""
+        if len(self.store):
+            save_store(self.store, folder / f"replay_{frames:09d}", link_from=self.exp.store_dir)
+
     def _request_checkpoint(self) -> None:
         self._checkpoint_due = True
 

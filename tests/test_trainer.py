@@ -310,6 +310,40 @@ def test_snapshots_and_ppod_eval_pictures_on_an_arena(tmp_path, capsys):
         assert im.size[1] == 256 and (im.size[0] + 4) % 260 == 0 and im.size[0] > 256
 
 
+def test_each_policy_snapshot_keeps_the_buffers_beside_it(tmp_path, capsys):
+    """At each policy snapshot the in-process trainer keeps D_R and D_V as they stand, for
+    ``ppod buffers``; bags the live store had written already are hard-linked, not copied."""
+    from ppod_ros.algo.replay.persistence import load_store
+    from ppod_ros.tools.cli import main as cli
+
+    base = ["ppo.num_steps=32", "ppo.num_minibatches=2", "ppo.epochs=1", "num_envs=4", "algo=ppod"]
+    base += ["replay.phi=0.3", "total_frames=512", "log.snapshot_every=256", "log.checkpoint_every=1"]
+    trainer = Trainer(cfg_for("test_corridor.yaml", tmp_path, *base))
+    seen: dict[int, tuple[list[int], list[int]]] = {}
+    logger_snapshot = trainer.logger.on_snapshot
+
+    def spy(folder, frames):  # what the store held when the snapshot was taken
+        seen[frames] = (trainer.store.dr_ids(), trainer.store.dv_ids())
+        logger_snapshot(folder, frames)
+
+    trainer.logger.on_snapshot = spy
+    trainer.run()
+    snaps = tmp_path / "snapshots"
+    assert sorted(int(p.stem.split("_")[1]) for p in snaps.glob("model_*.pt")) == sorted(seen) == [128, 256, 512]
+    for frames, (dr, dv) in seen.items():
+        kept = load_store(snaps / f"replay_{frames:09d}", strict=True)
+        assert (kept.dr_ids(), kept.dv_ids()) == (dr, dv) and kept.demos()
+    # the demonstration's bag never changes: one file on disk, linked into every snapshot
+    live = {p.name: p.stat().st_ino for p in (tmp_path / "replay" / "episodes").glob("*.mcap")}
+    demo_bag = snaps / "replay_000000512" / "episodes" / "ep00000001_r0000.mcap"
+    assert demo_bag.stat().st_ino == live["ep00000001_r0000.mcap"] and demo_bag.stat().st_nlink >= 3
+    assert any(dv for _, dv in seen.values()) and len({str(v) for v in seen.values()}) > 1  # the buffers moved
+    assert cli(["buffers", str(snaps / "replay_000000256")]) == 0
+    rows = capsys.readouterr().out.splitlines()[2:]
+    assert [r.split()[0] for r in rows] == ["D_V"] * len(seen[256][1]) + ["D_R"] * len(seen[256][0])
+    assert [r for r in rows if r.startswith("D_R")][0].split()[:3] == ["D_R", "1", "demo"]
+
+
 @pytest.mark.parametrize("config", ["sparse_lunar_lander.yaml", "one_box_easy_mini.yaml"])
 def test_resume_restarts_the_episodes_of_envs_whose_state_cannot_be_pickled(tmp_path, config):
     """Box2D (EzPickle: a fresh env) and PyBullet (a client of this process) envs: the checkpoint

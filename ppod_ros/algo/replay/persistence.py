@@ -13,6 +13,7 @@ import dataclasses
 import json
 import logging
 import math
+import os
 import shutil
 import threading
 import time
@@ -42,8 +43,11 @@ def _bag_uid(e: _Entry) -> int:
     return (e.id - 1) % EPISODE_UID_MAX + 1
 
 
-def save_store(store: ReplayStore, directory, extra: dict | None = None) -> Path:
-    """Persist the store under ``directory`` (incremental, atomic); returns the index path."""
+def save_store(store: ReplayStore, directory, extra: dict | None = None, link_from=None) -> Path:
+    """Persist the store under ``directory`` (incremental, atomic); returns the index path.
+
+    ``link_from``: another store folder whose bags are hard-linked instead of written again (a
+    bag's name fixes its content: entry id and value revision), for copies beside the live one."""
     d = Path(directory)
     epdir = d / EPISODE_DIR
     epdir.mkdir(parents=True, exist_ok=True)
@@ -52,9 +56,10 @@ def save_store(store: ReplayStore, directory, extra: dict | None = None) -> Path
     written = 0
     for e in store._dr + store._dv:
         p = epdir / e.bag_name
-        if not p.exists():
-            write_episode(p, e.ep, uid=_bag_uid(e), start_ns=0, fsync=True)
-            written += 1
+        if p.exists() or (link_from is not None and _link(Path(link_from) / EPISODE_DIR / e.bag_name, p)):
+            continue
+        write_episode(p, e.ep, uid=_bag_uid(e), start_ns=0, fsync=True)
+        written += 1
     index = {
         "format": INDEX_FORMAT,
         "version": INDEX_VERSION,
@@ -90,6 +95,14 @@ def save_store(store: ReplayStore, directory, extra: dict | None = None) -> Path
             bag.unlink(missing_ok=True)
     log.debug("replay store saved to %s (%d new bags)", d, written)
     return path
+
+
+def _link(src: Path, dst: Path) -> bool:
+    try:
+        os.link(src, dst)
+    except OSError:  # not there (yet), or another file system
+        return False
+    return True
 
 
 def load_store(
