@@ -19,13 +19,13 @@ at several snapshots and at the end (the paper's Figure S1), with a GIF of one f
 ``OUT/buffers_<method>_s<seed>_<frames>.png``); ``summary.json`` gets ``eval_success`` and lengths.
 
 Per update the history records the success rate over the last 100 live episodes, the mean return
-and length, rho, phi, |D_R|, |D_V|, the replay share of the frames, the entropy and the critic's
-max V on the demonstration's states, and the training's wall time (``time``, carried over the
-sittings; ``train_time_s`` is its value at the last update). ``OUT/<method>_s<seed>.json`` holds each run's curve,
-``OUT/summary.json`` per method ``final_success`` (a list, one per seed), ``frames``,
-``frames_to_0.5``, ``frames_to_0.9`` and ``best_success``, and ``OUT/success.png`` the
-mean/min/max success over seeds. Run it alone on the machine: the load average at the start
-and end of each run is recorded.
+and length, rho, phi, |D_R|, |D_V|, the replay share of the update's frames, the entropy, the
+critic's max V on the demonstration's states, and the training's wall time (``time``, carried over
+the sittings; ``train_time_s`` is its value at the last update). ``OUT/<method>_s<seed>.json``
+holds each run's curve, ``OUT/summary.json`` per method ``final_success`` (a list, one per seed),
+``frames``, ``frames_to_0.5``, ``frames_to_0.9``, ``best_success``, and the replay share and the
+entropy over the last 20 updates, and ``OUT/success.png`` the mean/min/max success over seeds.
+Run it alone on the machine: the load average at the start and end of each run is recorded.
 """
 
 from __future__ import annotations
@@ -103,10 +103,7 @@ def run_one(
         "command": " ".join(cmd),
         "history": [{k: h.get(k) for k in KEYS if k in h} for h in history],
     }
-    for h in res["history"]:
-        live, rep = h.get("live_frames"), h.get("replayed_frames")
-        if live is not None and rep is not None and live + rep > 0:
-            h["replay_share"] = rep / (live + rep)
+    replay_shares(res["history"])
     (out / f"{method}_s{seed}.json").write_text(json.dumps(res, indent=1, default=float))
     print(f"[{method} s{seed}] {res['frames']} frames, success {res['final_success']}", flush=True)
     return res
@@ -173,6 +170,27 @@ def demo_boxes(meta: dict) -> str | None:
     return layout_key(boxes)
 
 
+def replay_shares(history: list[dict]) -> None:
+    """Each row's ``replay_share``: the replayed part of the frames played since the row before.
+    The frame counters are the coordinator's, which start again at 0 when a resume rebuilds it
+    (the arenas' PyBullet worlds cannot be pickled): a count below the row before's marks that."""
+    prev_live, prev_rep = 0.0, 0.0
+    for h in history:
+        live, rep = h.get("live_frames"), h.get("replayed_frames")
+        if live is None or rep is None:
+            continue
+        if live < prev_live or rep < prev_rep:
+            prev_live, prev_rep = 0.0, 0.0
+        d_live, d_rep = live - prev_live, rep - prev_rep
+        h["replay_share"] = d_rep / (d_live + d_rep) if d_live + d_rep > 0 else None
+        prev_live, prev_rep = live, rep
+
+
+def _mean_last(history: list[dict], key: str, n: int = 20):
+    vals = [h[key] for h in history[-n:] if h.get(key) is not None and h[key] == h[key]]
+    return float(np.mean(vals)) if vals else None
+
+
 def frames_to(history, level: float):
     for h in history:
         s = h.get("success_rate")
@@ -194,12 +212,16 @@ def summarise(out: Path, task: str, methods, seeds) -> dict:
         runs = [json.loads(p.read_text()) for s in seeds if (p := out / f"{m}_s{s}.json").exists()]
         if not runs:
             continue
+        for r in runs:  # per update, also in files written when it was the share since the sitting's start
+            replay_shares(r["history"])
         summary["methods"][m] = {
             "seeds": [r["seed"] for r in runs],
             "final_success": [r["final_success"] for r in runs],
             "frames": [r["frames"] for r in runs],
             "frames_to_0.5": [frames_to(r["history"], 0.5) for r in runs],
             "frames_to_0.9": [frames_to(r["history"], 0.9) for r in runs],
+            "replay_share_last_20_updates": [_mean_last(r["history"], "replay_share") for r in runs],
+            "entropy_last_20_updates": [_mean_last(r["history"], "entropy") for r in runs],
             "best_success": [
                 max(
                     (h["success_rate"] for h in r["history"] if h.get("success_rate") == h.get("success_rate")),
@@ -213,6 +235,7 @@ def summarise(out: Path, task: str, methods, seeds) -> dict:
             summary["methods"][m].update(
                 eval_success=[e["success_rate"] for e in evals],
                 eval_median_length=[e["median_length"] for e in evals],
+                eval_mean_length=[e["mean_length"] for e in evals],
                 demo_length=evals[0]["demo_lengths"],
             )
         if m == "bc":

@@ -265,6 +265,13 @@ def test_ppod_eval_runs_a_trained_policy_on_unseen_seeds(tmp_path, capsys):
     assert res["episodes"] == 3 and 0.0 <= res["success_rate"] <= 1.0 and res["trained_frames"] == 256
     assert res["mean_length"] > 0 and Path(res["weights"]).name == "checkpoint.pt"
     assert len(res["successes"]) == 3 and np.mean(res["successes"]) == res["success_rate"]
+    assert res["deterministic"] is True  # the mode by default, and with --deterministic
+    for flag, deterministic in (("--deterministic", True), ("--stochastic", False)):
+        assert cli(["eval", str(tmp_path), "--episodes", "2", flag]) == 0
+        assert json.loads(capsys.readouterr().out)["deterministic"] is deterministic
+    with pytest.raises(SystemExit):  # one or the other
+        cli(["eval", str(tmp_path), "--deterministic", "--stochastic"])
+    assert "not allowed with argument" in capsys.readouterr().err
     assert cli(["eval", str(tmp_path / "nothing")]) == 2
     assert "no config.yaml" in capsys.readouterr().err
     # pictures need a camera task / an arena: a clear error, nothing written

@@ -7,11 +7,12 @@ rl-zoo's ``enjoy``).
 
 The run's configuration comes from ``RUN_DIR/config.yaml`` (written by ``ppod train``) or
 ``RUN_DIR/launch_params.yaml`` (written by ``ppod launch``), the weights from ``checkpoint.pt`` (the
-learner of any online algorithm) or ``bc_model.pt`` (BC). The policy acts on its mode unless
-``--stochastic``; the episodes use seeds ``--seed, --seed + 1, ...``, which no training slot used
-(those are ``seed * 1000 + k``). Prints success rate, mean return and the mean and median episode
-length as JSON; ``--out FILE`` saves them. ``--weights`` evaluates another file of the run instead
-(a snapshot kept with ``log.snapshot_every``: the policy at that point of training). On arena tasks
+learner of any online algorithm) or ``bc_model.pt`` (BC). The policy acts on its mode
+(``--deterministic``, the default, as in SB3's ``evaluate_policy``) unless ``--stochastic``; the
+episodes use seeds ``--seed, --seed + 1, ...``, which no training slot used (those are
+``seed * 1000 + k``). Prints success rate, mean return and the mean and median episode length as
+JSON; ``--out FILE`` saves them. ``--weights`` evaluates another file of the run instead (a
+snapshot kept with ``log.snapshot_every``: the policy at that point of training). On arena tasks
 the JSON also has each episode's box positions (``box_starts``) and the success per box layout
 (``success_by_boxes``): whether the policy solves layouts its demonstration did not show.
 
@@ -175,7 +176,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("run_dir", type=Path, help="a run folder of ppod train or ppod launch")
     ap.add_argument("--episodes", type=int, default=50, help="episodes to run (default 50)")
     ap.add_argument("--seed", type=int, default=10_000, help="seed of the first episode (default 10000)")
-    ap.add_argument("--stochastic", action="store_true", help="sample actions instead of taking the mode")
+    mode = ap.add_mutually_exclusive_group()
+    mode.add_argument("--deterministic", action="store_true", help="act on the policy's mode (the default)")
+    mode.add_argument("--stochastic", action="store_true", help="sample actions instead of taking the mode")
     add_set_argument(ap, "env_kwargs.max_steps=50", "a parameter of the run's config")
     ap.add_argument("--weights", type=Path, help="evaluate this file instead (e.g. RUN_DIR/snapshots/model_*.pt)")
     ap.add_argument("--video", type=Path, metavar="PATH", help="save the first episode: .gif, or a PNG strip")

@@ -1,0 +1,59 @@
+"""bench/arena_benchmark.py: a run carried over two sittings, its summary, and the per-update replay share."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("arena_benchmark", ROOT / "bench" / "arena_benchmark.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["arena_benchmark"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_replay_share_is_per_update_and_survives_a_counter_restart(bench):
+    history = [
+        {"frames": 100, "live_frames": 80, "replayed_frames": 20},  # 20 of 100
+        {"frames": 200, "live_frames": 130, "replayed_frames": 70},  # 50 of 100
+        {"frames": 300, "live_frames": 230, "replayed_frames": 70},  # 0 of 100
+        # a resume rebuilt the coordinator: the counters start again from 0
+        {"frames": 400, "live_frames": 75, "replayed_frames": 25},  # 25 of 100
+        {"frames": 500, "live_frames": 75, "replayed_frames": 25},  # nothing played: unknown
+        {"frames": 600},  # no counters in the row
+    ]
+    bench.replay_shares(history)
+    assert [h.get("replay_share") for h in history] == [0.2, 0.5, 0.0, 0.25, None, None]
+    assert bench._mean_last(history, "replay_share", n=4) == pytest.approx(0.125)  # unknowns left out
+
+
+def test_a_run_over_two_sittings_appends_its_curve_and_summarises(bench, tmp_path, capsys):
+    small = ["num_envs=2", "ppo.num_steps=32", "ppo.num_minibatches=1", "ppo.epochs=1", "replay.phi=0.3"]
+    args = ["--task", "test_corridor", "--methods", "ppod", "--seeds", "0", "--snapshot-every", "0"]
+    args += ["--checkpoint-every", "1", "--out", str(tmp_path), *(a for s in small for a in ("--set", s))]
+    assert bench.main([*args, "--frames", "128"]) == 0
+    first = json.loads((tmp_path / "ppod_s0.json").read_text())
+    assert first["frames"] == 128 and len(first["history"]) == 2
+    assert bench.main([*args, "--frames", "256"]) == 0  # a second sitting: --resume from the checkpoint
+    run = json.loads((tmp_path / "ppod_s0.json").read_text())
+    assert "--resume" in run["command"] and run["frames"] == 256
+    frames = [h["frames"] for h in run["history"]]
+    assert frames == [64, 128, 192, 256] and run["history"][:2] == first["history"]
+    times = [h["time"] for h in run["history"]]
+    assert times == sorted(times) and run["train_time_s"] == times[-1]
+    assert all(0.0 <= h["replay_share"] <= 1.0 for h in run["history"])
+    summary = json.loads((tmp_path / "summary.json").read_text())["methods"]["ppod"]
+    assert summary["frames"] == [256] and summary["seeds"] == [0] and len(summary["final_success"]) == 1
+    assert len(summary["frames_to_0.5"]) == 1 and len(summary["replay_share_last_20_updates"]) == 1
+    assert bench.main([*args, "--frames", "256"]) == 0  # nothing to go: kept as it is
+    assert "already at 256 frames" in capsys.readouterr().out
