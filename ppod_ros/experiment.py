@@ -194,7 +194,8 @@ class Experiment:
     def coordinator(self, store: ReplayStore, num_slots: int, seed: int | None = None) -> Coordinator:
         """The per-slot schedule and recorders. A store saved by the replay node carries the
         source-choice RNG (``extra['scheduler']``): the schedule then continues where it stopped
-        instead of starting its random sequence again."""
+        instead of starting its random sequence again. A saved store's ``extra['live']`` (the
+        replay node's and the trainer's) restores the success window and the live-play counts."""
         cfg = self.cfg
         coord = Coordinator(
             store,
@@ -206,6 +207,8 @@ class Experiment:
         )
         if "scheduler" in store.extra:
             coord.scheduler.load_state_dict(store.extra["scheduler"])
+        if "live" in store.extra:
+            coord.load_live_state(store.extra["live"])
         return coord
 
     def _torch(self) -> None:

@@ -229,6 +229,7 @@ class Trainer:
     def save_checkpoint(self) -> Path:
         """The learner, the store and (when picklable) the running world, at a point where the
         pending steps ``msgs`` are exactly the ones the learner expects next."""
+        self.store.extra["live"] = self.coord.live_state()  # the success window, for a restart without the world
         self.store.save(self.exp.store_dir)
         world = None
         # EzPickle envs (Box2D) pickle as a fresh env, not as the running one: no world for them;

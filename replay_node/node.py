@@ -167,6 +167,7 @@ class ReplayNode(Node):
     def save(self, background: bool = False) -> None:
         self.session.mark_saved(time.monotonic())
         self.store.extra["scheduler"] = self.coord.scheduler.state_dict()  # the schedule continues on restart
+        self.store.extra["live"] = self.coord.live_state()  # and the success window
         self.saver.save(background)
 
     # -- reporting ------------------------------------------------------------------------------

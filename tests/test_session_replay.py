@@ -621,3 +621,34 @@ def test_the_session_imports_no_ros():
         "assert not bad, bad"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_the_live_record_survives_a_restart_through_the_saved_store(tmp_path):
+    """The success window and the live counts go into the store's extra and come back, so that a
+    restarted replay node (or trainer) reports the same success rate, and a restored episode count
+    does not make the first episode after the restart trigger a save."""
+    from ppod_ros.algo.replay.persistence import load_store
+
+    sess, coord, store, port = make(save_every_episodes=3, min_save_interval=0.0)
+    sess.learner_present()
+    sess.tick(1.0)
+    for k in range(4):  # two successes, two failures
+        uid = UID + k
+        sess.on_reset_answer(0, True, str(uid), 2.0 + k)
+        sess.on_step(0, step(0, uid=uid), 2.0 + k)
+        sess.on_action(0, act(0, uid=uid), 2.0 + k)
+        sess.on_step(0, step(1, uid=uid, reward=float(k % 2), done=True), 2.0 + k)
+        sess.on_action(0, act(1, uid=uid), 2.0 + k)
+    assert coord.live_episodes == 4 and coord.success_rate() == 0.5 and coord.live_frames == 4
+    store.extra["live"] = coord.live_state()
+    store.save(tmp_path)
+    again = load_store(tmp_path)
+    restored = SpyCoordinator(again, 1, seed=0, record=True, window=100)
+    restored.load_live_state(again.extra["live"])
+    assert list(restored.live_results) == list(coord.live_results)
+    assert (restored.live_episodes, restored.live_frames, restored.replayed_frames) == (4, 4, 0)
+    assert restored.success_rate() == 0.5 and restored.mean_length() == 1.0
+    opts = dict(lost_timeout=LOST, slot_timeout=SLOT, resend_timeout=RESEND)
+    fresh = ReplaySession(1, restored, FakePort(), now=0.0, save_every_episodes=3, min_save_interval=0.0, **opts)
+    assert not fresh.save_policy.episodes_due(restored.live_episodes + 2, 10.0)
+    assert fresh.save_policy.episodes_due(restored.live_episodes + 3, 10.0)

@@ -356,11 +356,14 @@ def test_resume_restarts_the_episodes_of_envs_whose_state_cannot_be_pickled(tmp_
     """Box2D (EzPickle: a fresh env) and PyBullet (a client of this process) envs: the checkpoint
     has no running world, and --resume restarts their episodes from the saved store."""
     small = ["num_envs=2", "ppo.num_steps=16", "ppo.num_minibatches=1", "ppo.epochs=1", "log.checkpoint_every=1"]
-    Trainer(cfg_for(config, tmp_path, *small, "total_frames=64")).run()
+    first = Trainer(cfg_for(config, tmp_path, *small, "total_frames=64"))
+    first.run()
     assert torch.load(tmp_path / "checkpoint.pt", weights_only=False)["world"] is None
     resumed = Trainer(cfg_for(config, tmp_path, *small, "total_frames=96"))
     resumed.load_checkpoint()
     assert resumed.learner.updates == 2
+    # the live record (success window, counts) goes on, though the episodes restart
+    assert resumed.coord.live_state() == first.coord.live_state() and resumed.coord.live_frames > 0
     resumed.run()
     assert resumed.learner.updates == 3 and len(resumed.store.demos()) >= 1
 

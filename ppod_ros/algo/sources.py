@@ -280,6 +280,25 @@ class Coordinator:
         self.live_episodes += 1
         self.live_results.append((bool(success), float(ret), int(length)))
 
+    # -- persistence -----------------------------------------------------------------------
+    def live_state(self) -> dict:
+        """The live-play record (the success window and the frame and episode counts), saved with
+        the store so that a restarted run's success rate goes on over the same last episodes
+        instead of a fresh, short window (3 successes in the first 4 episodes would read 0.75)."""
+        return {
+            "results": [list(r) for r in self.live_results],
+            "live_episodes": self.live_episodes,
+            "live_frames": self.live_frames,
+            "replayed_frames": self.replayed_frames,
+            "lost_episodes": self.lost_episodes,
+        }
+
+    def load_live_state(self, state: dict) -> None:
+        self.live_results.clear()
+        self.live_results.extend((bool(s), float(r), int(n)) for s, r, n in state.get("results", []))
+        for key in ("live_episodes", "live_frames", "replayed_frames", "lost_episodes"):
+            setattr(self, key, int(state.get(key, 0)))
+
     # -- reporting -------------------------------------------------------------------------
     def success_rate(self) -> float:
         if not self.live_results:

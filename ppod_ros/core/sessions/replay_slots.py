@@ -283,6 +283,7 @@ class ReplaySession:
         self.learner_wait_log_after = float(learner_wait_log_after)
         self.replay_factory = replay_factory or _replay_slot
         self.save_policy = SavePolicy(save_every_episodes, save_every_s, min_save_interval, now=now)
+        self.save_policy.saved_at_episodes = coordinator.live_episodes  # a restored count is not all new
         self.counts: Counter[str] = Counter()
         self._warned: dict[str, tuple[float, int]] = {}  # kind -> (time of the last warning, suppressed since)
         self._slots = [_Slot(k) for k in range(self.num_slots)]
