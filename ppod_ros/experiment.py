@@ -361,6 +361,7 @@ def preflight(cfg: Config, log: Log = print) -> None:
 # the run logger: one row per update into history, TensorBoard, checkpoints, the summary
 # ---------------------------------------------------------------------------------------------
 REPLAY_KEYS = (
+    "live_episodes",
     "live_frames",
     "replayed_frames",
     "success_rate",
