@@ -191,9 +191,14 @@ def _mean_last(history: list[dict], key: str, n: int = 20):
     return float(np.mean(vals)) if vals else None
 
 
-def frames_to(history, level: float):
+def frames_to(history, level: float, window: int = 100):
+    """The frames at the first row whose success rate reaches ``level`` over a full window (rows
+    with fewer than ``window`` live episodes behind them are skipped; older histories without the
+    count are taken as they are)."""
     for h in history:
         s = h.get("success_rate")
+        if h.get("live_episodes") is not None and h["live_episodes"] < window:
+            continue
         if s is not None and s == s and s >= level:
             return h["frames"]
     return None

@@ -57,3 +57,15 @@ def test_a_run_over_two_sittings_appends_its_curve_and_summarises(bench, tmp_pat
     assert len(summary["frames_to_0.5"]) == 1 and len(summary["replay_share_last_20_updates"]) == 1
     assert bench.main([*args, "--frames", "256"]) == 0  # nothing to go: kept as it is
     assert "already at 256 frames" in capsys.readouterr().out
+
+
+def test_frames_to_a_level_needs_a_full_window(bench):
+    history = [
+        {"frames": 10, "success_rate": 1.0, "live_episodes": 3},  # 3 of 3: not a full window
+        {"frames": 20, "success_rate": 0.4, "live_episodes": 120},
+        {"frames": 30, "success_rate": 0.6, "live_episodes": 160},
+        {"frames": 40, "success_rate": float("nan"), "live_episodes": 170},
+    ]
+    assert bench.frames_to(history, 0.5) == 30 and bench.frames_to(history, 0.3) == 20
+    assert bench.frames_to(history, 0.7) is None
+    assert bench.frames_to([{"frames": 5, "success_rate": 0.9}], 0.5) == 5  # a history without counts
