@@ -191,17 +191,19 @@ def _mean_last(history: list[dict], key: str, n: int = 20):
     return float(np.mean(vals)) if vals else None
 
 
-def frames_to(history, level: float, window: int = 100):
-    """The frames at the first row whose success rate reaches ``level`` over a full window (rows
-    with fewer than ``window`` live episodes behind them are skipped; older histories without the
-    count are taken as they are)."""
+def full_windows(history, window: int = 100):
+    """The rows with a success rate over a full window: ``window`` live episodes behind them (older
+    histories without the count are taken as they are)."""
     for h in history:
         s = h.get("success_rate")
-        if h.get("live_episodes") is not None and h["live_episodes"] < window:
+        if s is None or s != s or (h.get("live_episodes") is not None and h["live_episodes"] < window):
             continue
-        if s is not None and s == s and s >= level:
-            return h["frames"]
-    return None
+        yield h
+
+
+def frames_to(history, level: float, window: int = 100):
+    """The frames at the first row whose success rate reaches ``level`` over a full window."""
+    return next((h["frames"] for h in full_windows(history, window) if h["success_rate"] >= level), None)
 
 
 def summarise(out: Path, task: str, methods, seeds) -> dict:
@@ -227,13 +229,7 @@ def summarise(out: Path, task: str, methods, seeds) -> dict:
             "frames_to_0.9": [frames_to(r["history"], 0.9) for r in runs],
             "replay_share_last_20_updates": [_mean_last(r["history"], "replay_share") for r in runs],
             "entropy_last_20_updates": [_mean_last(r["history"], "entropy") for r in runs],
-            "best_success": [
-                max(
-                    (h["success_rate"] for h in r["history"] if h.get("success_rate") == h.get("success_rate")),
-                    default=None,
-                )
-                for r in runs
-            ],
+            "best_success": [max((h["success_rate"] for h in full_windows(r["history"])), default=None) for r in runs],
         }
         evals = [json.loads(p.read_text()) for s in seeds if (p := out / f"eval_{m}_s{s}.json").exists()]
         if evals:
