@@ -206,8 +206,7 @@ class LogConfig:
     checkpoint_every: int = 10
     """save a checkpoint every this many updates (0: only at the end)"""
     snapshot_every: int = 0
-    """keep the policy's weights every this many frames in run_dir/snapshots (0: never), for ppod eval --weights;
-    ppod train keeps D_R and D_V beside them (replay_<frames>/, for ppod buffers)"""
+    """keep the policy (and, in ppod train, D_R and D_V) every this many frames in run_dir/snapshots (0: never)"""
     tensorboard: bool = True
     """write TensorBoard scalars to run_dir/tb"""
     progress: bool = True
