@@ -10,8 +10,11 @@ from __future__ import annotations
 
 import argparse
 import ipaddress
+import os
 import signal
 import sys
+import threading
+import time
 from pathlib import Path
 
 from ppod_ros.core.config import add_set_argument
@@ -97,6 +100,29 @@ def parser() -> argparse.ArgumentParser:
 
 def _sigterm(_signum, _frame) -> None:
     raise KeyboardInterrupt
+
+
+#: seconds the view may take to stop after SIGINT or SIGTERM
+STOP_GRACE_S = 5.0
+
+
+def bounded_stop(grace: float = STOP_GRACE_S) -> None:
+    """End the process ``grace`` seconds after the first SIGINT or SIGTERM, whatever the main
+    thread is doing. Its Python handler (the KeyboardInterrupt that starts the clean stop) only runs
+    once the main thread is back from C code, and a wait inside rclpy's executor or its shutdown
+    once kept the view alive through SIGINT and SIGTERM under load. The C-level handler also writes
+    the signal to a pipe (``signal.set_wakeup_fd``), which a thread reads. Call from the main thread."""
+    r, w = os.pipe()
+    os.set_blocking(w, False)
+    signal.set_wakeup_fd(w, warn_on_full_buffer=False)
+
+    def watch() -> None:
+        os.read(r, 1)
+        time.sleep(grace)
+        print(f"ppod view: not stopped {grace:g} s after the signal (rclpy did not return); exiting", flush=True)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="ppod-view-stop", daemon=True).start()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -188,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
         host = f"[{args.host}]" if ":" in args.host else args.host
         print(f"ppod view: serving http://{host}:{server.port}/ (ROS_DOMAIN_ID={domain})", flush=True)
         signal.signal(signal.SIGTERM, _sigterm)
+        bounded_stop()
         while True:
             node.spin(0.05)
             if bridge is not None:
