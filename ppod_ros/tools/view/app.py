@@ -84,9 +84,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--executor",
         choices=EXECUTORS,
-        default="events",
-        help="executor of the view's node: events (rclpy's experimental EventsExecutor, the default: "
-        "a third of the CPU, docs/view.md) or rclpy (its SingleThreadedExecutor)",
+        default="rclpy",
+        help="executor of the view's node: rclpy (its SingleThreadedExecutor, the default) or events "
+        "(its experimental EventsExecutor: a third of the CPU, but a view that once did not stop; docs/view.md)",
     )
     p.add_argument(
         "--foxglove",
