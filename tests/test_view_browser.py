@@ -273,6 +273,7 @@ def test_page_shows_disconnected_and_reconnects(node_procs, ros_domain, browser)
     browser.get(url)
     poll_until(lambda: _conn(browser) == "connected", 30, "the page to connect", [view])
     assert view.stop() == 0
+    assert "ppod view: stopped" in view.output() and "not stopped" not in view.output()  # a clean stop
     poll_until(lambda: _conn(browser) == "disconnected", 30, "the page to show 'disconnected'")
     assert "disconnected" in browser.find_element(By.ID, "conn").text
     view2, _ = _view(node_procs, ros_domain, port=port)

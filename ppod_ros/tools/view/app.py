@@ -9,6 +9,7 @@ The node (:mod:`ppod_ros.tools.view.node`) spins in the main thread, the web ser
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import ipaddress
 import os
 import signal
@@ -84,9 +85,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--executor",
         choices=EXECUTORS,
-        default="rclpy",
-        help="executor of the view's node: rclpy (its SingleThreadedExecutor, the default) or events "
-        "(its experimental EventsExecutor: a third of the CPU, but a view that once did not stop; docs/view.md)",
+        default="events",
+        help="executor of the view's node: events (rclpy's experimental EventsExecutor, the default: "
+        "a third of the CPU, docs/view.md) or rclpy (its SingleThreadedExecutor)",
     )
     p.add_argument(
         "--foxglove",
@@ -98,20 +99,15 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def _sigterm(_signum, _frame) -> None:
-    raise KeyboardInterrupt
-
-
 #: seconds the view may take to stop after SIGINT or SIGTERM
 STOP_GRACE_S = 5.0
 
 
 def bounded_stop(grace: float = STOP_GRACE_S) -> None:
     """End the process ``grace`` seconds after the first SIGINT or SIGTERM, whatever the main
-    thread is doing. Its Python handler (the KeyboardInterrupt that starts the clean stop) only runs
-    once the main thread is back from C code, and a wait inside rclpy's executor or its shutdown
-    once kept the view alive through SIGINT and SIGTERM under load. The C-level handler also writes
-    the signal to a pipe (``signal.set_wakeup_fd``), which a thread reads. Call from the main thread."""
+    thread is doing: a backstop for a stop that hangs in rclpy. The signal's Python handler only
+    runs once the main thread is back from C code; the C-level handler also writes the signal to a
+    pipe (``signal.set_wakeup_fd``), which a thread reads. Call from the main thread."""
     r, w = os.pipe()
     os.set_blocking(w, False)
     signal.set_wakeup_fd(w, warn_on_full_buffer=False)
@@ -119,7 +115,9 @@ def bounded_stop(grace: float = STOP_GRACE_S) -> None:
     def watch() -> None:
         os.read(r, 1)
         time.sleep(grace)
-        print(f"ppod view: not stopped {grace:g} s after the signal (rclpy did not return); exiting", flush=True)
+        print(f"ppod view: not stopped {grace:g} s after the signal; exiting. Where each thread was:", flush=True)
+        faulthandler.dump_traceback(file=sys.stdout, all_threads=True)
+        sys.stdout.flush()
         os._exit(0)
 
     threading.Thread(target=watch, name="ppod-view-stop", daemon=True).start()
@@ -213,9 +211,13 @@ def main(argv: list[str] | None = None) -> int:
             print(warning, file=sys.stderr, flush=True)
         host = f"[{args.host}]" if ":" in args.host else args.host
         print(f"ppod view: serving http://{host}:{server.port}/ (ROS_DOMAIN_ID={domain})", flush=True)
-        signal.signal(signal.SIGTERM, _sigterm)
+        # SIGINT and SIGTERM only ask the loop to stop: a KeyboardInterrupt raised wherever the
+        # signal lands (inside an executor callback) left the view unable to stop (docs/view.md)
+        stop = threading.Event()
+        signal.signal(signal.SIGINT, lambda _s, _f: stop.set())
+        signal.signal(signal.SIGTERM, lambda _s, _f: stop.set())
         bounded_stop()
-        while True:
+        while not stop.is_set():
             node.spin(0.05)
             if bridge is not None:
                 bridge.tick()

@@ -66,7 +66,7 @@ class ViewNode:
         domain_id: int | None = None,
         slot_prefix: str = "env",
         camera: str = "auto",
-        executor: str = "rclpy",
+        executor: str = "events",
     ):
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import Twist

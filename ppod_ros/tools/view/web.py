@@ -24,7 +24,7 @@ import threading
 import time
 from pathlib import Path
 
-from aiohttp import WSMsgType, web
+from aiohttp import WSCloseCode, WSMsgType, web
 
 from ppod_ros.tools.view.model import ViewModel
 
@@ -50,6 +50,7 @@ class WebServer:
         self.model, self.host, self.port = model, host, int(port)
         self.state_period, self.frame_period = float(state_period), float(frame_period)
         self.clients: set[int] = set()
+        self._sockets: set[web.WebSocketResponse] = set()
         self.frames_sent = 0
         self._ids = itertools.count(1)
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -93,7 +94,8 @@ class WebServer:
         app.router.add_get("/", self._index)
         app.router.add_get("/ws", self._ws)
         app.router.add_static("/static/", STATIC_DIR, follow_symlinks=False)
-        runner = web.AppRunner(app, handle_signals=False, access_log=None)
+        # shutdown_timeout: how long a stop waits for handlers still running (aiohttp's default: 60 s)
+        runner = web.AppRunner(app, handle_signals=False, access_log=None, shutdown_timeout=1.0)
         await runner.setup()
         site = web.TCPSite(runner, self.host, self.port)
         await site.start()
@@ -102,6 +104,10 @@ class WebServer:
         try:
             await self._stop.wait()
         finally:
+            # An open page's handler waits for its next message: close the sockets first, or the
+            # stop waits for every page (a stopped view then hung until aiohttp's shutdown timeout)
+            for ws in list(self._sockets):
+                await ws.close(code=WSCloseCode.GOING_AWAY, message=b"ppod view stopped")
             await runner.cleanup()
 
     # -- handlers -----------------------------------------------------------------------------------
@@ -111,6 +117,7 @@ class WebServer:
     async def _ws(self, request: web.Request) -> web.StreamResponse:
         ws = web.WebSocketResponse(heartbeat=10.0, max_msg_size=MAX_MESSAGE)
         await ws.prepare(request)
+        self._sockets.add(ws)
         client = next(self._ids)
         self.clients.add(client)
         answers: asyncio.Queue = asyncio.Queue(maxsize=MAX_ANSWERS)
@@ -132,6 +139,7 @@ class WebServer:
                 await asyncio.sleep(0)  # a flood of commands still lets the sender run
         finally:
             sender.cancel()
+            self._sockets.discard(ws)
             self.clients.discard(client)
             self.model.command(client, {"type": "release"}, time.monotonic())
         return ws
