@@ -47,7 +47,8 @@ sys.path.insert(0, str(ROOT))
 from ppod_ros.experiment import REPLAY_KEYS  # noqa: E402  (the run logger's own list)
 
 METHODS = {"ppod": [], "ppo": ["algo=ppo"], "ppo_bc": ["algo=ppo_bc"], "bc": ["algo=bc"]}
-KEYS = ("frames", "time", *REPLAY_KEYS, "entropy", "fps")  # what the history keeps of each update's row
+# what the history keeps of each update's row
+KEYS = ("frames", "time", *REPLAY_KEYS, "demo_value_max", "entropy", "fps")
 
 
 def load() -> str:

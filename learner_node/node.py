@@ -13,7 +13,6 @@ import sys
 import time
 
 import rclpy
-import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
@@ -82,9 +81,11 @@ class LearnerNode(Node):
         cfg, exp = self.cfg, self.exp
         if not cfg.ros.train:
             trained = exp.learner(1)
-            if exp.load_checkpoint(trained, []) is None:
-                raise ConfigError(f"ros.train false (inference only) needs a checkpoint: {exp.checkpoint_path}")
-            self.get_logger().info(f"inference only: the policy of {exp.checkpoint_path}, nothing is written")
+            try:
+                weights = exp.load_policy(trained)["path"]  # checkpoint.pt, or bc_model.pt of a BC run
+            except ConfigError as exc:
+                raise ConfigError(f"ros.train false (inference only) cannot serve run_dir's policy: {exc}") from None
+            self.get_logger().info(f"inference only: the policy of {weights}, nothing is written")
             return exp.policy_server(self.n, trained, episodes=0)
         if not exp.algo.online:
             cloned, losses, n_demos = exp.cloned_policy()
@@ -145,7 +146,7 @@ class LearnerNode(Node):
     # -- checkpoints ----------------------------------------------------------------------------
     def save_checkpoint(self):
         if self.offline is not None:
-            return torch.save({"model": self.learner.model.state_dict()}, self.exp.run_dir / "bc_model.pt")
+            return self.exp.save_bc_model(self.learner)
         return self.exp.save_checkpoint(self.learner, self.logger.history)
 
     def _resume(self, learner) -> None:

@@ -192,10 +192,9 @@ class Experiment:
         return store
 
     def coordinator(self, store: ReplayStore, num_slots: int, seed: int | None = None) -> Coordinator:
-        """The per-slot schedule and recorders. A store saved by the replay node carries the
-        source-choice RNG (``extra['scheduler']``): the schedule then continues where it stopped
-        instead of starting its random sequence again. A saved store's ``extra['live']`` (the
-        replay node's and the trainer's) restores the success window and the live-play counts."""
+        """The per-slot schedule and recorders. A saved store (the replay node's or the trainer's)
+        carries the source-choice RNG and the live-play record (:meth:`Coordinator.persist`): the
+        schedule, the success window and the live-play counts then go on where they stopped."""
         cfg = self.cfg
         coord = Coordinator(
             store,
@@ -205,10 +204,7 @@ class Experiment:
             window=cfg.log.window,
             add_successes=cfg.replay.add_successes,
         )
-        if "scheduler" in store.extra:
-            coord.scheduler.load_state_dict(store.extra["scheduler"])
-        if "live" in store.extra:
-            coord.load_live_state(store.extra["live"])
+        coord.restore()
         return coord
 
     def _torch(self) -> None:
@@ -302,6 +298,44 @@ class Experiment:
             learner.reward_transform.load_state_dict(state["gail"])
         return state
 
+    def save_bc_model(self, learner: Learner) -> Path:
+        """``run_dir/bc_model.pt``: the weights of a cloned policy (BC has no checkpoint to resume)."""
+        import torch
+
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        state = {"model": learner.model.state_dict()}
+        return atomic_write(self.bc_model_path, lambda f: torch.save(state, f))
+
+    def load_policy(self, learner: Learner, weights: Path | None = None) -> dict:
+        """Load a trained policy's weights into ``learner.model`` and return the file's state:
+        ``weights``, or the run's ``checkpoint.pt`` (an online algorithm) or ``bc_model.pt`` (BC),
+        the run's own algorithm's first. Policy snapshots load too. A missing or foreign file is a
+        :class:`ConfigError` naming it, so ``ppod eval`` and the inference-only learner node say
+        the same."""
+        import torch
+
+        if weights is None:
+            # the run's own algorithm's file first: a BC run in a folder that once held an online run
+            order = (self.checkpoint_path, self.bc_model_path)
+            weights = next((p for p in (order if self.algo.online else order[::-1]) if p.is_file()), None)
+            if weights is None:
+                raise ConfigError(f"{self.run_dir}: no checkpoint.pt or bc_model.pt (nothing trained there yet?)")
+        elif not weights.is_file():
+            raise ConfigError(f"{weights}: no such file")
+        try:
+            state = torch.load(weights, weights_only=False)
+        except Exception as exc:  # noqa: BLE001 - a truncated or foreign file: say which
+            raise ConfigError(f"{weights}: cannot be read as a torch file ({exc.__class__.__name__})") from None
+        if not isinstance(state, dict) or not ("learner" in state or "model" in state):
+            raise ConfigError(f"{weights}: not a checkpoint, snapshot or BC model of ppod_ros")
+        try:
+            learner.model.load_state_dict(state["learner"]["model"] if "learner" in state else state["model"])
+        except RuntimeError as exc:
+            first = str(exc).splitlines()[0]
+            raise ConfigError(f"{weights}: its weights do not fit the run's model ({first})") from None
+        state["path"] = weights
+        return state
+
     def run_logger(
         self,
         save_checkpoint: Callable[[], Any] | None = None,
@@ -322,6 +356,10 @@ class Experiment:
     @property
     def checkpoint_path(self) -> Path:
         return self.run_dir / "checkpoint.pt"
+
+    @property
+    def bc_model_path(self) -> Path:
+        return self.run_dir / "bc_model.pt"
 
 
 def build(cfg: Config, *, shares_machine: bool = False, log: Log = print, seed: bool = True) -> Experiment:
@@ -371,7 +409,6 @@ REPLAY_KEYS = (
     "phi",
     "dr_size",
     "dv_size",
-    "demo_value_max",
 )
 
 
@@ -395,6 +432,8 @@ class RunLogger:
         self.save_checkpoint = save_checkpoint
         self.log_updates = log_updates
         self.history: list[dict] = []
+        self._demos = self._read_demos()  # for the critic's max V on them in every row
+        self._demo_seqs: list | None = None  # them as the learner sees them (stacked at the first row)
         self.t0 = time.monotonic()
         # a resumed run's rows go on from the restored history's last time (set at the first row)
         self._time_base: float | None = None
@@ -419,6 +458,9 @@ class RunLogger:
             "time": self._time_base + time.monotonic() - self.t0,
         }
         row.update({k: float(replay_stats[k]) for k in REPLAY_KEYS if k in replay_stats})
+        demo_value = self._demo_value(learner)
+        if demo_value is not None:
+            row["demo_value_max"] = demo_value
         row.update({k: float(v) for k, v in learner.last_update_stats.items()})
         self.history.append(row)
         if self.writer is not None:
@@ -454,6 +496,27 @@ class RunLogger:
         if self.on_snapshot is not None:
             self.on_snapshot(d, learner.frames)
         self._snapshot_at = learner.frames // every * every + every
+
+    def _read_demos(self) -> list[Episode]:
+        """The demonstrations of an algorithm that loads them into D_R (none for vanilla PPO)."""
+        if not self.exp.algo.loads_demos:
+            return []
+        try:
+            return self.exp.demos()
+        except ConfigError as exc:  # a learner on a machine without the demo folder
+            self.exp.log(f"max V on the demonstrations is not recorded: {exc}")
+            return []
+
+    def _demo_value(self, learner: Learner) -> float | None:
+        """``max_t V(s_t)`` of the critic on the demonstrations (how much it expects along them),
+        the same in every process that trains; ``None`` without demonstrations."""
+        from ppod_ros.algo.bc import demo_sequences, max_value_on
+
+        if not self._demos:
+            return None
+        if self._demo_seqs is None:
+            self._demo_seqs = demo_sequences(self._demos, learner.k)
+        return max_value_on(learner.model, self._demo_seqs)
 
     def write_summary(self, summary: dict[str, Any]) -> Path:
         summary = {**summary, "history": self.history}

@@ -10,7 +10,8 @@ Checkpoints (``run_dir/checkpoint.pt``, every ``log.checkpoint_every`` updates a
 the model, optimiser, counters, every RNG and, when the envs can be pickled, the whole running state
 (envs, sources, coordinator, in-flight steps), so ``--resume`` continues bit-identically. Envs whose
 running state cannot be pickled (Box2D's EzPickle makes a fresh env; PyBullet refuses) restart
-their episodes on resume, with the replay store reloaded from ``run_dir/replay``.
+their episodes on resume, with the replay store reloaded from ``run_dir/replay`` and the schedule's
+RNG and live-play record from the store's ``extra`` (:meth:`~ppod_ros.algo.sources.Coordinator.persist`).
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ from pathlib import Path
 
 from gymnasium.utils import EzPickle
 
-from ppod_ros.algo.bc import demo_sequences, max_value_on
 from ppod_ros.algo.checkpoint import set_rng_state
 from ppod_ros.algo.learner import Learner
 from ppod_ros.algo.replay.persistence import save_store
@@ -60,8 +60,6 @@ class Trainer:
         self.coord = self.exp.coordinator(self.store, self.n)
         self.learner = self.exp.learner(self.n, logger=log)
         self.learner.on_update = self._on_update
-        # the demonstrations as the learner sees them, for the critic's max V on them in the history
-        self._demo_seqs = demo_sequences(self.store.demos(), self.learner.k)
         if self.pool is not None:
             self.lives: list = [self.pool.slots[i] for i in range(self.n)]
         else:
@@ -165,10 +163,7 @@ class Trainer:
         return self.logger.history
 
     def _on_update(self, learner: Learner) -> None:
-        stats = self.coord.stats()
-        if self._demo_seqs:
-            stats["demo_value_max"] = max_value_on(learner.model, self._demo_seqs)
-        row = self.logger.record(learner, stats)
+        row = self.logger.record(learner, self.coord.stats())
         if self._progress is not None:
             self._progress.update(self._task, completed=learner.frames, stats=self._stats_text(row))
 
@@ -229,7 +224,7 @@ class Trainer:
     def save_checkpoint(self) -> Path:
         """The learner, the store and (when picklable) the running world, at a point where the
         pending steps ``msgs`` are exactly the ones the learner expects next."""
-        self.store.extra["live"] = self.coord.live_state()  # the success window, for a restart without the world
+        self.coord.persist()  # the schedule's RNG and the success window, for a restart without the world
         self.store.save(self.exp.store_dir)
         world = None
         # EzPickle envs (Box2D) pickle as a fresh env, not as the running one: no world for them;
@@ -256,6 +251,7 @@ class Trainer:
             self.store = self.coord.store
         else:
             self.store = self.exp.store(resume=True)
+            # the store's saved schedule RNG wins; the seed serves stores saved before it was kept
             self.coord = self.exp.coordinator(self.store, self.n, seed=self.cfg.seed + self.learner.updates)
             self.learner.drop_in_flight()  # episodes restart
             self.msgs = {}
@@ -264,8 +260,6 @@ class Trainer:
 
 def train_bc(cfg: Config, log=print) -> dict:
     """Behaviour cloning on the demonstrations only, then an evaluation on the live env."""
-    import torch
-
     from ppod_ros.algo.bc import evaluate_policy
 
     exp = build(cfg, log=log)
@@ -278,8 +272,7 @@ def train_bc(cfg: Config, log=print) -> dict:
     res.update(
         demos=n_demos, final_bc_loss=losses[-1] if losses else float("nan"), wall_s=time.perf_counter() - t0, frames=0
     )
-    exp.run_dir.mkdir(parents=True, exist_ok=True)
-    torch.save({"model": learner.model.state_dict()}, exp.run_dir / "bc_model.pt")
+    exp.save_bc_model(learner)
     (exp.run_dir / "summary.json").write_text(json.dumps(res, indent=2))
     log(f"BC on {n_demos} demos: success {res['success_rate']:.2f}, return {res['mean_return']:.3f}")
     return res

@@ -166,8 +166,7 @@ class ReplayNode(Node):
 
     def save(self, background: bool = False) -> None:
         self.session.mark_saved(time.monotonic())
-        self.store.extra["scheduler"] = self.coord.scheduler.state_dict()  # the schedule continues on restart
-        self.store.extra["live"] = self.coord.live_state()  # and the success window
+        self.coord.persist()  # the schedule's RNG and the success window go on after a restart
         self.saver.save(background)
 
     # -- reporting ------------------------------------------------------------------------------

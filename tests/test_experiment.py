@@ -77,6 +77,15 @@ def test_every_online_algorithm_trains_over_ros(node_procs, ros_domain, tmp_path
     assert launch.proc.wait(60) == 0  # the stack stops when the learner is done; the summary is written by then
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["updates"] == 3 and summary["frames"] == 768, summary
+    import torch
+
+    # every update's row has what the in-process trainer records, the critic on the demo included
+    history = torch.load(run_dir / "checkpoint.pt", weights_only=False)["history"]
+    assert len(history) == 3, history
+    if ALGORITHMS[algo].loads_demos:
+        assert all(np.isfinite(h["demo_value_max"]) for h in history), history
+    else:
+        assert all("demo_value_max" not in h for h in history), history
 
 
 @pytest.mark.ros
@@ -194,7 +203,7 @@ def test_the_source_choice_continues_after_a_restart(tmp_path):
     store = exp.store()
     coord = exp.coordinator(store, 2)
     first = [coord.scheduler.choose(k % 2)[0] for k in range(20)]
-    store.extra["scheduler"] = coord.scheduler.state_dict()
+    coord.persist()
     store.save(exp.store_dir)
     expected = [coord.scheduler.choose(k % 2)[0] for k in range(40)]
     restarted = exp.coordinator(exp.store(resume=True), 2)
@@ -202,6 +211,40 @@ def test_the_source_choice_continues_after_a_restart(tmp_path):
     fresh = exp.coordinator(exp.store(), 2)  # without the saved state it starts over
     assert [fresh.scheduler.choose(k % 2)[0] for k in range(20)] == first
     assert "dr" in expected and "live" in expected
+
+
+def test_load_policy_finds_the_runs_weights_and_names_a_bad_file(tmp_path):
+    """``checkpoint.pt`` (online algorithms) first, else ``bc_model.pt`` (BC): the one loader of
+    ``ppod eval`` and the inference-only learner node; a missing, foreign or misfitting file is a
+    ConfigError naming it."""
+    import torch
+
+    exp = build(_cfg(tmp_path, "bc"))
+    with pytest.raises(ConfigError, match="no checkpoint.pt or bc_model.pt"):
+        exp.load_policy(exp.learner(1))
+    trained = exp.learner(1)
+    for p in trained.model.parameters():
+        torch.nn.init.normal_(p)
+    assert exp.save_bc_model(trained) == tmp_path / "bc_model.pt"
+    fresh = exp.learner(1)
+    assert exp.load_policy(fresh)["path"] == tmp_path / "bc_model.pt"
+    for a, b in zip(fresh.model.state_dict().values(), trained.model.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+    exp.save_checkpoint(exp.learner(1), [])  # both files: each run takes its own algorithm's
+    assert exp.load_policy(fresh)["path"] == tmp_path / "bc_model.pt"
+    assert build(_cfg(tmp_path, "ppo")).load_policy(fresh)["path"] == tmp_path / "checkpoint.pt"
+    torch.save({"something": 1}, tmp_path / "foreign.pt")
+    (tmp_path / "broken.pt").write_bytes(b"not a torch file")
+    wide = build(_cfg(tmp_path, "bc", "model.hidden=[13]")).learner(1)
+    for weights, match in (
+        (tmp_path / "missing.pt", "missing.pt: no such file"),
+        (tmp_path / "foreign.pt", "not a checkpoint, snapshot or BC model"),
+        (tmp_path / "broken.pt", "cannot be read as a torch file"),
+    ):
+        with pytest.raises(ConfigError, match=match):
+            exp.load_policy(fresh, weights)
+    with pytest.raises(ConfigError, match="do not fit the run's model"):
+        exp.load_policy(wide, tmp_path / "bc_model.pt")
 
 
 def test_allocator_tuning_applies_on_glibc():

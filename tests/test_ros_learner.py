@@ -108,16 +108,18 @@ def test_learner_pairs_rejects_malformed_and_answers_duplicates(node_procs, ros_
         assert out.count(f"dropped ({kind})") == 1, out
 
 
-def test_inference_only_learner_drives_the_slots_and_writes_nothing(node_procs, ros_node, tmp_path):
-    """``-p ros.train:=false``: the learner node serves its checkpoint's policy through the same
-    topics (the replay node records the episodes as live ones), trains nothing and writes nothing."""
+@pytest.mark.parametrize("algo", ["ppo", "bc"])
+def test_inference_only_learner_drives_the_slots_and_writes_nothing(node_procs, ros_node, tmp_path, algo):
+    """``-p ros.train:=false``: the learner node serves its run's policy (``checkpoint.pt``, or a BC
+    run's ``bc_model.pt``) through the same topics (the replay node records the episodes as live
+    ones), trains nothing and writes nothing."""
     import time
 
     from diagnostic_msgs.msg import DiagnosticArray
 
     from ppod_ros.core.config import load_config
     from ppod_ros.ros.topics import qos
-    from ppod_ros.trainer import Trainer
+    from ppod_ros.trainer import train
 
     root = Path(__file__).resolve().parents[1]
     run = tmp_path / "trained"
@@ -125,8 +127,8 @@ def test_inference_only_learner_drives_the_slots_and_writes_nothing(node_procs, 
         root / "config" / "test_corridor.yaml",
         [
             f"run_dir={run}",
-            "algo=ppo",
-            "demo_dir=",
+            f"algo={algo}",
+            *(["demo_dir="] if algo == "ppo" else ["bc.epochs=2", "bc.eval_episodes=1"]),
             "num_envs=2",
             "ppo.num_steps=32",
             "total_frames=128",
@@ -134,15 +136,14 @@ def test_inference_only_learner_drives_the_slots_and_writes_nothing(node_procs, 
             "log.tensorboard=false",
         ],
     )
-    Trainer(cfg).run()
+    train(cfg)
+    assert (run / ("checkpoint.pt" if algo == "ppo" else "bc_model.pt")).is_file()
     before = {p: p.stat().st_mtime_ns for p in run.rglob("*")}
     common = [
         "-p",
         "env_id:=ppod_ros/Corridor-v0",
         "-p",
         "num_envs:=2",
-        "-p",
-        "algo:=ppo",
         "-p",
         f"run_dir:={run}",
         "-p",
@@ -156,10 +157,12 @@ def test_inference_only_learner_drives_the_slots_and_writes_nothing(node_procs, 
                 episodes.append(int({kv.key: kv.value for kv in st.values}["live_episodes"]))
 
     ros_node.node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, qos("diagnostics"))
-    sim = node_procs("sim_node.node", *common)
+    sim = node_procs("sim_node.node", *common, "-p", "algo:=ppo")
     replay = node_procs(
         "replay_node.node",
         *common,
+        "-p",
+        "algo:=ppo",
         "-p",
         "replay.save_every_episodes:=0",
         "-p",
@@ -167,8 +170,9 @@ def test_inference_only_learner_drives_the_slots_and_writes_nothing(node_procs, 
         "-p",
         f"run_dir:={tmp_path / 'replay_run'}",
     )
-    learner = node_procs("learner_node.node", *common, "-p", "ros.train:=false")
+    learner = node_procs("learner_node.node", *common, "-p", f"algo:={algo}", "-p", "ros.train:=false")
     learner.wait_for_output("inference only", 60)
+    assert ("bc_model.pt" in learner.output()) == (algo == "bc")
     ros_node.wait(lambda: episodes and episodes[-1] >= 5, 120, "five live episodes", procs=(sim, replay, learner))
     assert learner.alive()  # inference has no frame budget
     time.sleep(0.5)

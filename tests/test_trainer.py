@@ -191,6 +191,29 @@ def test_ppod_solves_corridor_where_vanilla_ppo_never_succeeds(tmp_path):
     assert ppo["episodes_dr"] == 0 and ppo["episodes_dv"] == 0
 
 
+def test_every_update_records_the_critics_max_value_on_the_demonstrations(tmp_path):
+    """``demo_value_max`` in each history row is max_t V(s_t) of the critic right after that
+    update on the demonstrations, a recurrent state reset at their start (RunLogger: the same for the
+    learner node); vanilla PPO, which loads no demonstrations, has none."""
+    from ppod_ros.algo.bc import demo_sequences, max_value_on
+
+    small = ["ppo.num_steps=16", "num_envs=2", "total_frames=96"]
+    trainer = Trainer(cfg_for("test_corridor.yaml", tmp_path / "demos", "algo=ppod", *small))
+    seen = []
+    record = trainer.logger.record
+
+    def spy(learner, stats):  # the value the row must hold, computed independently after the update
+        seen.append(max_value_on(learner.model, demo_sequences(trainer.exp.demos(), learner.k)))
+        return record(learner, stats)
+
+    trainer.logger.record = spy
+    history = trainer.run()["history"]
+    assert len(history) == 3 and [h["demo_value_max"] for h in history] == pytest.approx(seen, abs=1e-6)
+    assert len(set(seen)) == 3  # each update moved the critic
+    plain = Trainer(cfg_for("test_corridor.yaml", tmp_path / "ppo", "algo=ppo", *small)).run()  # demo_dir set
+    assert all("demo_value_max" not in h for h in plain["history"])
+
+
 @pytest.mark.slow
 def test_gru_policy_solves_memory_task_feedforward_cannot(tmp_path):
     common = [
@@ -280,6 +303,13 @@ def test_ppod_eval_runs_a_trained_policy_on_unseen_seeds(tmp_path, capsys):
     assert cli(["eval", str(tmp_path), "--episodes", "1", "--trajectory", str(tmp_path / "t.png")]) == 2
     assert "--trajectory needs an arena task" in capsys.readouterr().err
     assert cli(["eval", str(tmp_path), "--weights", str(tmp_path / "missing.pt")]) == 2
+    assert f"--weights {tmp_path / 'missing.pt'}: no such file" in capsys.readouterr().err
+    # a run folder that was moved or copied is evaluated from where it is, not where it was trained
+    moved = tmp_path / "moved"
+    shutil.copytree(tmp_path, moved, ignore=shutil.ignore_patterns("moved"))
+    (tmp_path / "checkpoint.pt").unlink()
+    assert cli(["eval", str(moved), "--episodes", "1"]) == 0
+    assert json.loads(capsys.readouterr().out)["weights"] == str(moved / "checkpoint.pt")
 
 
 def test_snapshots_and_ppod_eval_pictures_on_an_arena(tmp_path, capsys):
@@ -364,6 +394,8 @@ def test_resume_restarts_the_episodes_of_envs_whose_state_cannot_be_pickled(tmp_
     assert resumed.learner.updates == 2
     # the live record (success window, counts) goes on, though the episodes restart
     assert resumed.coord.live_state() == first.coord.live_state() and resumed.coord.live_frames > 0
+    # and the source choice goes on with the RNG it had, not from a new seed
+    assert resumed.coord.scheduler.state_dict() == first.coord.scheduler.state_dict()
     resumed.run()
     assert resumed.learner.updates == 3 and len(resumed.store.demos()) >= 1
 

@@ -299,6 +299,21 @@ class Coordinator:
         for key in ("live_episodes", "live_frames", "replayed_frames", "lost_episodes"):
             setattr(self, key, int(state.get(key, 0)))
 
+    def persist(self) -> None:
+        """Put what a restart needs besides the buffers into the store's ``extra``, to be saved with
+        it: the source-choice RNG (``scheduler``: the schedule goes on instead of starting its random
+        sequence again) and the live-play record (``live``). The trainer and the replay node both
+        call this right before they save the store; :meth:`restore` reads it back."""
+        self.store.extra["scheduler"] = self.scheduler.state_dict()
+        self.store.extra["live"] = self.live_state()
+
+    def restore(self) -> None:
+        """Continue from what :meth:`persist` left in a loaded store (nothing, if it holds none)."""
+        if "scheduler" in self.store.extra:
+            self.scheduler.load_state_dict(self.store.extra["scheduler"])
+        if "live" in self.store.extra:
+            self.load_live_state(self.store.extra["live"])
+
     # -- reporting -------------------------------------------------------------------------
     def success_rate(self) -> float:
         if not self.live_results:

@@ -190,7 +190,7 @@ class RosConfig:
     resume: bool = False
     """replay_node, learner_node: continue from run_dir (the launcher sets it when it respawns them)"""
     train: bool = True
-    """learner_node: false = inference only: drive the slots with run_dir/checkpoint.pt's policy, write nothing"""
+    """learner_node: false = inference only: drive the slots with run_dir's trained policy, write nothing"""
     respawn: bool = False
     """launcher: restart a node that dies"""
     respawn_delay: float = 1.0

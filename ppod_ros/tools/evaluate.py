@@ -29,7 +29,7 @@ import json
 import sys
 from pathlib import Path
 
-from ppod_ros.core.config import ConfigError, add_set_argument, load_config
+from ppod_ros.core.config import ConfigError, add_set_argument, apply_overrides, load_config
 
 
 class Recorder:
@@ -119,34 +119,24 @@ def evaluate(
     trajectory: Path | None = None,
     trajectory_episodes: int = 10,
 ) -> dict:
-    import torch
-
     from ppod_ros.algo.bc import evaluate_policy
     from ppod_ros.experiment import build
 
     for name in ("config.yaml", "launch_params.yaml"):
         if (run_dir / name).is_file():
-            cfg = load_config(run_dir / name, overrides)
+            # the folder named here is the run's, wherever its config says it was trained
+            cfg = apply_overrides(load_config(run_dir / name, overrides), {"run_dir": str(run_dir)})
             break
     else:
         raise ConfigError(
             f"{run_dir}: no config.yaml or launch_params.yaml (not a run folder of ppod train or launch?)"
         )
-    if weights is None:
-        weights = next((run_dir / n for n in ("checkpoint.pt", "bc_model.pt") if (run_dir / n).is_file()), None)
-        if weights is None:
-            raise ConfigError(f"{run_dir}: no checkpoint.pt or bc_model.pt to evaluate")
-    elif not weights.is_file():
-        raise ConfigError(f"--weights {weights}: no such file")
     exp = build(cfg, log=lambda text: None)
     learner = exp.learner(1)
-    state = torch.load(weights, weights_only=False)
-    if not isinstance(state, dict) or not ("learner" in state or "model" in state):
-        raise ConfigError(f"{weights}: not a checkpoint, snapshot or BC model of ppod_ros")
-    try:
-        learner.model.load_state_dict(state["learner"]["model"] if "learner" in state else state["model"])
-    except RuntimeError as exc:
-        raise ConfigError(f"{weights}: its weights do not fit the run's model ({str(exc).splitlines()[0]})") from None
+    if weights is not None and not weights.is_file():
+        raise ConfigError(f"--weights {weights}: no such file")
+    state = exp.load_policy(learner, weights)
+    weights = state["path"]
     rec = Recorder(video is not None, trajectory_episodes if trajectory is not None else 0)
     env = exp.env()
     try:
