@@ -49,8 +49,7 @@ class WebServer:
     ):
         self.model, self.host, self.port = model, host, int(port)
         self.state_period, self.frame_period = float(state_period), float(frame_period)
-        self.clients: set[int] = set()
-        self._sockets: set[web.WebSocketResponse] = set()
+        self._sockets: set[web.WebSocketResponse] = set()  # the open pages, closed first at a stop
         self.frames_sent = 0
         self._ids = itertools.count(1)
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -119,7 +118,6 @@ class WebServer:
         await ws.prepare(request)
         self._sockets.add(ws)
         client = next(self._ids)
-        self.clients.add(client)
         answers: asyncio.Queue = asyncio.Queue(maxsize=MAX_ANSWERS)
         sender = asyncio.create_task(self._send_loop(ws, client, answers))
         try:
@@ -140,7 +138,6 @@ class WebServer:
         finally:
             sender.cancel()
             self._sockets.discard(ws)
-            self.clients.discard(client)
             self.model.command(client, {"type": "release"}, time.monotonic())
         return ws
 
