@@ -78,6 +78,7 @@ def run_one(
         *([f"replay.rho={rho}"] if rho is not None else []),
     ]
     cfg = load_config(config, overrides)
+    load0 = os.getloadavg()
     t0 = time.perf_counter()
     s = train(cfg, log=lambda *_: None)
     res = {
@@ -85,6 +86,7 @@ def run_one(
         "seed": seed,
         "rho": effective_replay(cfg).rho,  # the initial rho (0 for the methods that never replay)
         "wall_s": time.perf_counter() - t0,
+        "load_avg": {"start": [round(x, 2) for x in load0], "end": [round(x, 2) for x in os.getloadavg()]},
         "config": config,
         "overrides": overrides,
     }

@@ -34,3 +34,5 @@
       dv_capacity: 50
       dr_capacity: 51
       alpha: 10.0
+    bc:
+      epochs: 3000  # the paper's 3,000 BC updates: the recurrent model takes one demonstration a batch

@@ -3,8 +3,10 @@ steps to :class:`ppod_ros.core.sessions.learner_batch.BatchSession` (batching, d
 answers them with :meth:`ppod_ros.algo.learner.Learner.act`, publishes the actions, trains.
 
 It subscribes the same per-slot topics whatever the source (live sim or replay): nothing here knows,
-or could know, where a step came from. Checkpoints, TensorBoard and the summary go through the
-experiment's run logger, as in ``ppod train``; at the frame budget the node exits with code 0.
+or could know, where a step came from. Which policy serves (training, BC's evaluation, inference
+only), the checkpoints and the summary are :class:`ppod_ros.core.sessions.learner_run.LearnerRun`'s,
+through the experiment's run logger as in ``ppod train``; at the frame budget the node exits with
+code 0.
 """
 
 from __future__ import annotations
@@ -17,10 +19,9 @@ from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from ppod_ros.algo.checkpoint import set_rng_state
-from ppod_ros.core.config import ConfigError
 from ppod_ros.core.protocol import ActionMsg
 from ppod_ros.core.sessions.learner_batch import BatchSession
+from ppod_ros.core.sessions.learner_run import LearnerRun
 from ppod_ros.experiment import build
 from ppod_ros.ros import codecs as rc
 from ppod_ros.ros.params import declare_config
@@ -36,10 +37,9 @@ class LearnerNode(Node):
         self.n = cfg.num_envs
         self.codec = rc.ObsCodec.from_space(exp.obs_space)
         self.action_spec = rc.ActionSpec.from_space(exp.action_space)
-        self.replay_status: dict[str, float] = {}
-        self.offline: dict | None = None  # BC: fitted on the demonstrations here, then served for evaluation
-        self.logger = None if not cfg.ros.train else exp.run_logger(self.save_checkpoint, log_updates=True)
-        self.learner = self._policy()
+        # training, BC's evaluation or inference only; checkpoints and the summary (rclpy-free)
+        self.run = LearnerRun(exp, self.n, log=self.get_logger().info, warn=self.get_logger().warning)
+        self.learner = self.run.learner
         self.reject = LogOnce(self.get_logger())
         self.inputs = rc.StepDecoder(self.codec, self.action_spec, self.reject)
         self.encoded: dict[int, object] = {}  # slot -> the serialized action last published
@@ -75,32 +75,6 @@ class LearnerNode(Node):
             f"model {type(self.learner.model).__name__}, run_dir {cfg.run_dir}"
         )
 
-    def _policy(self):
-        """Training (online algorithms), BC (fit on the demos, then evaluated through the stack) or,
-        with ``ros.train`` false, inference only: the checkpoint's policy serves until stopped."""
-        cfg, exp = self.cfg, self.exp
-        if not cfg.ros.train:
-            trained = exp.learner(1)
-            try:
-                weights = exp.load_policy(trained)["path"]  # checkpoint.pt, or bc_model.pt of a BC run
-            except ConfigError as exc:
-                raise ConfigError(f"ros.train false (inference only) cannot serve run_dir's policy: {exc}") from None
-            self.get_logger().info(f"inference only: the policy of {weights}, nothing is written")
-            return exp.policy_server(self.n, trained, episodes=0)
-        if not exp.algo.online:
-            cloned, losses, n_demos = exp.cloned_policy()
-            self.offline = {"demos": n_demos, "final_bc_loss": losses[-1] if losses else float("nan")}
-            self.get_logger().info(
-                f"{cfg.algo}: fitted on {n_demos} demonstrations; evaluating "
-                f"{cfg.bc.eval_episodes} episodes through the stack"
-            )
-            return exp.policy_server(self.n, cloned)
-        learner = exp.learner(self.n, logger=self.get_logger().warning)
-        learner.on_update = lambda learner: self.logger.record(learner, self.replay_status)
-        if cfg.ros.resume:
-            self._resume(learner)
-        return learner
-
     @property
     def finished(self) -> bool:
         return self.learner.done
@@ -135,28 +109,7 @@ class LearnerNode(Node):
 
     def _on_diagnostics(self, msg) -> None:
         """The replay node's status (rho, phi, |D_R|, |D_V|, success rate), for the run logger."""
-        for st in msg.status:
-            if st.name.startswith("ppod/") and "replay" in st.name:
-                for kv in st.values:
-                    try:
-                        self.replay_status[kv.key] = float(kv.value)
-                    except ValueError:
-                        pass
-
-    # -- checkpoints ----------------------------------------------------------------------------
-    def save_checkpoint(self):
-        if self.offline is not None:
-            return self.exp.save_bc_model(self.learner)
-        return self.exp.save_checkpoint(self.learner, self.logger.history)
-
-    def _resume(self, learner) -> None:
-        state = self.exp.load_checkpoint(learner, self.logger.history)
-        if state is None:
-            self.get_logger().info(f"ros.resume: no checkpoint at {self.exp.checkpoint_path}, starting fresh")
-            return
-        set_rng_state(state["rng"])
-        learner.drop_in_flight()  # episodes restart: steps of the previous process are dropped
-        self.get_logger().info(f"resumed from {self.exp.checkpoint_path} at {learner.frames} frames")
+        self.run.on_status((st.name, [(kv.key, kv.value) for kv in st.values]) for st in msg.status)
 
     # -- reporting ------------------------------------------------------------------------------
     def stats(self) -> dict:
@@ -177,28 +130,11 @@ class LearnerNode(Node):
             self.diag_pub.publish(diagnostic_array(self, f"ppod/{self.get_name()}", text, s))
 
     def close(self) -> None:
-        if self.logger is None:
-            return  # inference only: nothing to write
         try:
-            if self.learner.done:
-                what = "frame budget reached" if self.offline is None else "evaluation done"
-                self.get_logger().info(
-                    f"{what}: {self.learner.frames} frames, {self.learner.stats()['updates']} updates"
-                )
-                self.save_checkpoint()
-                summary = dict(self.learner.stats())
-                if self.offline is not None:
-                    summary.update(self.offline, **self.learner.results())
-                summary.update({f"replay/{k}": v for k, v in self.replay_status.items()})
-                summary["steps_in"] = self.session.steps_in
-                summary["wall_s"] = self.session.elapsed(time.monotonic())  # from the first step
-                self.logger.write_summary(summary)
+            if self.run.finish(self.session.steps_in, self.session.elapsed(time.monotonic())) is not None:
                 self._publish_diagnostics(final=True)
-            elif self.learner.frames > 0:
-                self.save_checkpoint()
         except Exception as exc:  # noqa: BLE001 - shutting down: report, keep going
             shutdown_logger(self).error(f"final checkpoint failed: {exc!r}")
-        self.logger.close()
 
 
 def main(args: list[str] | None = None) -> int:

@@ -47,23 +47,14 @@ class Trainer:
         self.exp: Experiment = build(cfg, log=log)
         write_params_file(cfg, self.exp.run_dir / "config.yaml", "written by `ppod train`: this run's configuration")
         self.n = cfg.num_envs
-        seeds = live_seeds(cfg, range(self.n))  # the same seeds as sim_node's slots
         self.pool = None  # EnvWorkers when env_processes > 0: the live slots step in worker processes
-        if cfg.env_processes > 0:
-            from ppod_ros.algo.env_workers import EnvWorkers
-
-            self.pool = EnvWorkers(cfg, seeds, cfg.env_processes)
-            self.envs = []
-        else:
-            self.envs = [self.exp.env() for _ in range(self.n)]
+        self.envs: list = []
+        self.lives: list = []
+        self._live_slots(live_seeds(cfg, range(self.n)))  # the same seeds as sim_node's slots
         self.store = self.exp.store()
         self.coord = self.exp.coordinator(self.store, self.n)
         self.learner = self.exp.learner(self.n, logger=log)
         self.learner.on_update = self._on_update
-        if self.pool is not None:
-            self.lives: list = [self.pool.slots[i] for i in range(self.n)]
-        else:
-            self.lives = [LiveSlot(env, seed=seeds[i]) for i, env in enumerate(self.envs)]
         self.sources: list = [None] * self.n
         self.msgs: dict = {}
         # A checkpoint is due after an update, but it is written at the top of the next loop turn:
@@ -72,6 +63,20 @@ class Trainer:
         self._checkpoint_due = False
         self.logger = self.exp.run_logger(save_checkpoint=self._request_checkpoint, on_snapshot=self._snapshot_store)
         self._progress = None
+
+    def _live_slots(self, seeds: dict[int, int]) -> None:
+        """The live slots, seeded with ``seeds`` (slot -> env seed), in worker processes with
+        ``env_processes`` (any running ones are replaced) or here."""
+        if self.cfg.env_processes > 0:
+            from ppod_ros.algo.env_workers import EnvWorkers
+
+            if self.pool is not None:
+                self.pool.close()
+            self.pool = EnvWorkers(self.cfg, seeds, self.cfg.env_processes)
+            self.lives = [self.pool.slots[i] for i in range(self.n)]
+        else:
+            self.envs = self.envs or [self.exp.env() for _ in range(self.n)]
+            self.lives = [LiveSlot(env, seed=seeds[i]) for i, env in enumerate(self.envs)]
 
     # -- episodes ---------------------------------------------------------------------------
     def _start(self, slot: int, msgs: dict) -> None:
@@ -255,6 +260,8 @@ class Trainer:
             self.coord = self.exp.coordinator(self.store, self.n, seed=self.cfg.seed + self.learner.updates)
             self.learner.drop_in_flight()  # episodes restart
             self.msgs = {}
+            # ... from new start positions: the slots' first seeds would replay the first sitting's
+            self._live_slots(live_seeds(self.cfg, range(self.n), sitting=self.learner.updates))
         set_rng_state(state["rng"])
 
 

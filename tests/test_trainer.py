@@ -398,6 +398,26 @@ def test_resume_restarts_the_episodes_of_envs_whose_state_cannot_be_pickled(tmp_
     assert resumed.coord.scheduler.state_dict() == first.coord.scheduler.state_dict()
     resumed.run()
     assert resumed.learner.updates == 3 and len(resumed.store.demos()) >= 1
+    # and the restarted episodes start from new positions, not from the first sitting's again
+    fresh = Trainer(cfg_for(config, tmp_path / "fresh", *small, "total_frames=64"))
+    probe = Trainer(cfg_for(config, tmp_path, *small, "total_frames=96"))
+    probe.load_checkpoint()
+    try:
+        for k in range(2):
+            assert not np.array_equal(probe.lives[k].start().obs, fresh.lives[k].start().obs), k
+    finally:
+        fresh.close()
+        probe.close()
+
+
+def test_live_seeds_are_the_sim_nodes_and_new_for_a_resumed_sitting():
+    from ppod_ros.algo.sources import live_seeds
+
+    cfg = load_config(None, ["seed=3"])
+    assert live_seeds(cfg, [0, 5]) == {0: 3000, 5: 3005}
+    later, other = live_seeds(cfg, range(4), sitting=7), live_seeds(cfg, range(4), sitting=8)
+    assert later == live_seeds(cfg, range(4), sitting=7)  # reproducible
+    assert len(set(later.values()) | set(other.values()) | set(range(3000, 3004))) == 12
 
 
 def test_success_by_box_layout_counts_each_layout_of_the_episodes():

@@ -59,9 +59,17 @@ def check_action(action_space, action: np.ndarray):
     raise InvalidAction(f"unsupported action space {action_space}")
 
 
-def live_seeds(cfg, slots: Iterable[int]) -> dict[int, int]:
-    """Slot ``k``'s env seed, the same in ``ppod train`` and in every sim_node: ``seed * 1000 + k``."""
-    return {int(k): cfg.seed * 1000 + int(k) for k in slots}
+def live_seeds(cfg, slots: Iterable[int], sitting: int = 0) -> dict[int, int]:
+    """Slot ``k``'s env seed, the same in ``ppod train`` and in every sim_node: ``seed * 1000 + k``.
+    A run resumed without its running world (``ppod train --resume`` of a PyBullet task) passes a
+    ``sitting`` other than 0 (the learner's updates), which gives every slot a new seed drawn from
+    both, so that the resumed sitting does not replay the first sitting's start positions."""
+    if sitting == 0:
+        return {int(k): cfg.seed * 1000 + int(k) for k in slots}
+    return {
+        int(k): int(np.random.SeedSequence([cfg.seed * 1000 + int(k), int(sitting)]).generate_state(1)[0])
+        for k in slots
+    }
 
 
 class LiveSlot:
