@@ -22,6 +22,7 @@ import pickle
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from gymnasium.utils import EzPickle
 
@@ -47,7 +48,7 @@ class Trainer:
         self.exp: Experiment = build(cfg, log=log)
         write_params_file(cfg, self.exp.run_dir / "config.yaml", "written by `ppod train`: this run's configuration")
         self.n = cfg.num_envs
-        self.pool = None  # EnvWorkers when env_processes > 0: the live slots step in worker processes
+        self.pool: Any = None  # EnvWorkers when env_processes > 0: the live slots step in worker processes
         self.envs: list = []
         self.lives: list = []
         self._live_slots(live_seeds(cfg, range(self.n)))  # the same seeds as sim_node's slots
