@@ -3,8 +3,9 @@
     .venv/bin/python bench/arena_benchmark.py --task one_box_easy_mini --methods ppod ppo --seeds 0 \
         --frames 1000000                       # -> bench/results/arena/one_box_easy_mini/
 
-Methods: ``ppod`` (PPO+D, the shipped config), ``ppo`` (vanilla, rho = phi = 0), ``ppo_bc`` (replayed
-demonstrations update with a behaviour-cloning loss), ``bc`` (supervised on the demonstration, then
+Methods: ``ppod`` (PPO+D, the shipped config), ``ppo`` (vanilla, rho = phi = 0), ``ppo_bc`` (the
+demonstration and the successes in D_R replayed with a behaviour-cloning loss, at the config's rho,
+phi = 0: no value buffer, as in the paper), ``bc`` (supervised on the demonstration, then
 evaluated). Every run is ``ppod train config/<task>.yaml`` in its own process, checkpointing every
 ``--checkpoint-every`` updates into ``OUT/runs/<method>_s<seed>``; running the same command again
 (or with a larger ``--frames``) continues each run with ``--resume`` from its last checkpoint, and
@@ -46,7 +47,9 @@ sys.path.insert(0, str(ROOT))
 
 from ppod_ros.experiment import REPLAY_KEYS  # noqa: E402  (the run logger's own list)
 
-METHODS = {"ppod": [], "ppo": ["algo=ppo"], "ppo_bc": ["algo=ppo_bc"], "bc": ["algo=bc"]}
+# PPO+BC is the paper's: the demonstration (and, as D_R, the successes) replayed with the BC loss,
+# no value buffer (phi 0: cloning D_V's failures would be a baseline the paper did not run)
+METHODS = {"ppod": [], "ppo": ["algo=ppo"], "ppo_bc": ["algo=ppo_bc", "replay.phi=0"], "bc": ["algo=bc"]}
 # what the history keeps of each update's row
 KEYS = ("frames", "time", *REPLAY_KEYS, "demo_value_max", "entropy", "fps")
 

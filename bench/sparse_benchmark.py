@@ -124,6 +124,13 @@ def _on_grid(grid, curve, constant: bool):
     return np.interp(grid, np.r_[0.0, c[:, 0]], np.r_[0.0, c[:, 1]])
 
 
+def late_mean(curve, frames: int, share: float = 0.1) -> float | None:
+    """The success rate averaged over the updates in the last ``share`` of the budget: less noisy
+    than the final value, which is one window of 100 episodes (standard error about 0.05 at 0.7)."""
+    late = [v for f, v in curve if f > (1 - share) * frames and v == v]
+    return round(float(np.mean(late)), 4) if late else None
+
+
 def frames_to(curve, level):
     for f, s in curve:
         if s == s and s >= level:
@@ -182,6 +189,7 @@ def summarise(
         entry = {
             "seeds": [r["seed"] for r in runs],
             "final_success": [r["final_success"] for r in runs],
+            "success_last_tenth": [r["final_success"] if m == "bc" else late_mean(r["curve"], frames) for r in runs],
             f"frames_to_{level}": hits,
             "final_return": [r.get("final_return") for r in runs],
             "fps": [r.get("fps") for r in runs],
@@ -290,18 +298,19 @@ def main() -> None:
         summary["best_rho_from"] = str(args.best_rho_from)
         (out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(
-        "\n| method | rho | seeds | final success (per seed) | final return (per seed) "
-        f"| frames to {args.level} (per seed) |"
-        "\n|---|---|---|---|---|---|"
+        "\n| method | rho | seeds | final success (per seed) | mean over the last tenth (per seed) "
+        f"| final return (per seed) | frames to {args.level} (per seed) |"
+        "\n|---|---|---|---|---|---|---|"
     )
     for m, entry in summary["methods"].items():
         rows = entry["by_rho"].items() if "by_rho" in entry else [(None, entry)]
         for rho, r in rows:
             rho = rho or ", ".join(f"{x:g}" for x in r["rho"] or []) or "-"
             fs = ", ".join(f"{x:.2f}" for x in r["final_success"])
+            late = ", ".join("-" if x is None else f"{x:.2f}" for x in r.get("success_last_tenth", []))
             fr = ", ".join("-" if x is None else f"{x:.2f}" for x in r["final_return"])
             ft = ", ".join("not reached" if x is None else f"{x / 1e6:.2f} M" for x in r[f"frames_to_{args.level}"])
-            print(f"| {m} | {rho} | {len(r['seeds'])} | {fs} | {fr} | {ft} |")
+            print(f"| {m} | {rho} | {len(r['seeds'])} | {fs} | {late} | {fr} | {ft} |")
         if "best_rho" in entry and "sweep" in entry:
             print(f"best rho for {m}: {entry['best_rho']:g} (mean final success per rho: {entry['sweep']})")
         if "warning" in entry:

@@ -1,0 +1,55 @@
+"""bench/sparse_benchmark.py: the late mean of a success curve, the best rho of a sweep, and a
+sweep's summary from saved runs."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location("sparse_benchmark", ROOT / "bench" / "sparse_benchmark.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["sparse_benchmark"] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_late_mean_averages_the_last_tenth_and_skips_missing_rates(bench):
+    curve = [[100, 0.0], [850, 0.2], [905, 0.5], [950, float("nan")], [1000, 0.7]]
+    assert bench.late_mean(curve, 1000) == pytest.approx(0.6)  # 0.5 and 0.7: after 900 frames
+    assert bench.late_mean(curve, 1000, share=0.2) == round((0.2 + 0.5 + 0.7) / 3, 4)  # kept to 4 places
+    assert bench.late_mean([[100, 0.1]], 1000) is None
+
+
+def test_best_rho_is_the_highest_mean_and_ties_go_to_the_smaller(bench):
+    assert bench.best_rho({"0.1": 0.5, "0.3": 0.7, "0.5": 0.6}) == 0.3
+    assert bench.best_rho({"0.5": 0.7, "0.1": 0.7, "0.3": 0.2}) == 0.1
+
+
+def test_a_sweeps_summary_has_each_rho_and_its_late_mean(bench, tmp_path):
+    for rho, rates in ((0.1, [0.2, 0.4, 0.6]), (0.3, [0.1, 0.8, 0.5])):
+        run = {
+            "method": "ppod",
+            "seed": 0,
+            "rho": rho,
+            "wall_s": 1.0,
+            "final_success": rates[-1],
+            "final_return": rates[-1],
+            "curve": [[f, r] for f, r in zip((400, 950, 1000), rates, strict=True)],
+            "return_curve": [[f, r] for f, r in zip((400, 950, 1000), rates, strict=True)],
+        }
+        (tmp_path / f"ppod_rho{rho:g}_s0.json").write_text(json.dumps(run))
+    s = bench.summarise(tmp_path, ["ppod"], [0], 1000, 0.85, rhos=[0.1, 0.3])
+    entry = s["methods"]["ppod"]
+    assert entry["sweep"] == {"0.1": 0.6, "0.3": 0.5} and entry["best_rho"] == 0.1
+    assert entry["by_rho"]["0.3"]["success_last_tenth"] == [pytest.approx(0.65)]
+    assert "warning" not in entry and (tmp_path / "success.png").is_file()
