@@ -307,7 +307,7 @@ def main() -> None:
         for rho, r in rows:
             rho = rho or ", ".join(f"{x:g}" for x in r["rho"] or []) or "-"
             fs = ", ".join(f"{x:.2f}" for x in r["final_success"])
-            late = ", ".join("-" if x is None else f"{x:.2f}" for x in r.get("success_last_tenth", []))
+            late = ", ".join("-" if x is None else f"{x:.2f}" for x in r["success_last_tenth"])
             fr = ", ".join("-" if x is None else f"{x:.2f}" for x in r["final_return"])
             ft = ", ".join("not reached" if x is None else f"{x / 1e6:.2f} M" for x in r[f"frames_to_{args.level}"])
             print(f"| {m} | {rho} | {len(r['seeds'])} | {fs} | {late} | {fr} | {ft} |")

@@ -11,8 +11,6 @@ The store is saved to ``run_dir/replay`` in the background from a snapshot, and 
 
 from __future__ import annotations
 
-import json
-import math
 import sys
 import time
 
@@ -171,15 +169,10 @@ class ReplayNode(Node):
 
     # -- reporting ------------------------------------------------------------------------------
     def stats(self) -> dict:
-        d = dict(self.coord.stats())
-        for k, c in enumerate(self.coord.source_counts):
-            d.update({f"slot{k}/{kind}": c.get(kind, 0) for kind in ("live", "dr", "dv")})
+        d = self.coord.diagnostics()
         d.update(self.session.stats())
         if self.coverage is not None:
             d.update(self.coverage.stats(time.monotonic()))
-        # D_V's priorities p_i as a JSON list (`ppod view` plots them; not a float, so float readers skip it)
-        pr = map(float, self.store.dv_priorities())
-        d["dv_priorities"] = json.dumps([round(p, 6) if math.isfinite(p) else None for p in pr])
         d.update({f"dropped/{k}": v for k, v in self.reject.counts.items()})
         d["dropped/unpaired"] = self.inputs.pairer.dropped
         return d

@@ -235,3 +235,16 @@ def ros_node(ros_env, ros_domain):
     h = RosHelper(ros_domain)
     yield h
     h.close()
+
+
+def load_bench(name: str):
+    """``bench/<name>.py`` as a module (the bench scripts are not a package)."""
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "bench" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod

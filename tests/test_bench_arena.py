@@ -2,24 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import load_bench  # tests/ is on the path
 
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("arena_benchmark", ROOT / "bench" / "arena_benchmark.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["arena_benchmark"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_bench("arena_benchmark")
 
 
 def test_replay_share_is_per_update_and_survives_a_counter_restart(bench):

@@ -3,24 +3,15 @@ sweep's summary from saved runs."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import pytest
-
-ROOT = Path(__file__).resolve().parents[1]
+from conftest import load_bench  # tests/ is on the path
 
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location("sparse_benchmark", ROOT / "bench" / "sparse_benchmark.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["sparse_benchmark"] = mod
-    spec.loader.exec_module(mod)
-    return mod
+    return load_bench("sparse_benchmark")
 
 
 def test_late_mean_averages_the_last_tenth_and_skips_missing_rates(bench):

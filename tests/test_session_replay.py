@@ -197,6 +197,27 @@ def test_replayed_dr_episode_served_in_lockstep_and_restarted():
     assert coord.source_counts[0]["dr"] == 2 and coord.replayed_frames == 3 and coord.live_episodes == 0
 
 
+def test_the_replay_nodes_diagnostics_count_each_slots_sources_and_list_dv_priorities():
+    import dataclasses
+    import json
+
+    d = demo(T=3)
+    sess, coord, store, _ = make(rho=0.5, phi=0.5, demos=[d], num_slots=3)
+    sess.learner_present()
+    sess.tick(1.0)  # each slot starts an episode: a D_R replay or a live one (D_V is empty)
+    failure = dataclasses.replace(d, rewards=np.zeros(3), values=np.array([0.2, 0.7, 0.1, 0.0]))
+    assert store.add_episode(failure) == "dv"
+    diag = coord.diagnostics()
+    for slot in range(3):
+        started = "dr" if sess.state(slot) == "replay" else "live"
+        assert {k: diag[f"slot{slot}/{k}"] for k in ("live", "dr", "dv")} == {
+            k: int(k == started) for k in ("live", "dr", "dv")
+        }, slot
+    assert json.loads(diag["dv_priorities"]) == [0.7]  # a JSON list, so readers of numbers skip it
+    stats = coord.stats()  # compared as JSON: no success yet, so the rates are NaN
+    assert json.dumps({k: diag[k] for k in stats}, sort_keys=True) == json.dumps(stats, sort_keys=True)
+
+
 def test_replay_resent_after_resend_timeout_and_abandoned_after_slot_timeout():
     sess, coord, _, port = make(rho=1.0, demos=[demo()])
     sess.learner_present()

@@ -16,6 +16,7 @@ The in-process trainer wires these objects directly; ``sim_node`` wraps :class:`
 
 from __future__ import annotations
 
+import json
 import math
 from collections import Counter, deque
 from collections.abc import Callable, Iterable
@@ -356,3 +357,14 @@ class Coordinator:
             episodes_dv=total["dv"],
         )
         return s
+
+    def diagnostics(self) -> dict:
+        """:meth:`stats`, each slot's episodes by source (``slot<k>/live``, ``/dr``, ``/dv``) and
+        D_V's priorities p_i as a JSON list (``dv_priorities``: ``ppod view`` plots them; not a
+        float, so readers of numbers skip it): the replay node's ``/diagnostics``."""
+        d = self.stats()
+        for k, c in enumerate(self.source_counts):
+            d.update({f"slot{k}/{kind}": c.get(kind, 0) for kind in ("live", "dr", "dv")})
+        pr = map(float, self.store.dv_priorities())
+        d["dv_priorities"] = json.dumps([round(p, 6) if math.isfinite(p) else None for p in pr])
+        return d
