@@ -67,13 +67,14 @@ class Trainer:
 
     def _live_slots(self, seeds: dict[int, int]) -> None:
         """The live slots, seeded with ``seeds`` (slot -> env seed), in worker processes with
-        ``env_processes`` (any running ones are replaced) or here."""
+        ``env_processes`` (running ones keep their envs and take the new seeds) or here."""
         if self.cfg.env_processes > 0:
             from ppod_ros.algo.env_workers import EnvWorkers
 
             if self.pool is not None:
-                self.pool.close()
-            self.pool = EnvWorkers(self.cfg, seeds, self.cfg.env_processes)
+                self.pool.reseed(seeds)
+            else:
+                self.pool = EnvWorkers(self.cfg, seeds, self.cfg.env_processes)
             self.lives = [self.pool.slots[i] for i in range(self.n)]
         else:
             self.envs = self.envs or [self.exp.env() for _ in range(self.n)]

@@ -94,3 +94,41 @@ def test_a_worker_that_cannot_build_its_env_is_a_clear_error():
     cfg = corridor("/tmp/unused", "env_id=ppod_ros/NoSuchTask-v0")
     with pytest.raises(EnvWorkerError, match="could not build its envs.*NoSuchTask"):
         EnvWorkers(cfg, live_seeds(cfg, range(2)), processes=1)
+
+
+def test_reseed_gives_the_running_workers_new_start_positions_without_new_processes():
+    """A resumed sitting's new seeds reach the slots in the workers already running (the same envs
+    and processes); each slot's next episode starts where a fresh slot with that seed starts."""
+    cfg = load_config(ROOT / "config" / "sparse_lunar_lander.yaml", [*QUIET, "num_envs=2"])
+    first, later = live_seeds(cfg, range(2)), live_seeds(cfg, range(2), sitting=3)
+    with EnvWorkers(cfg, first, processes=2) as pool:
+        pids = [p.pid for p in pool._procs]
+        for k in first:
+            pool.slots[k].submit_start(uid=k)
+        before = pool.collect()
+        pool.reseed(later)
+        assert [p.pid for p in pool._procs] == pids and all(s.done for s in pool.slots.values())
+        for k in later:
+            pool.slots[k].submit_start(uid=10 + k)
+        after = pool.collect()
+    for k in later:
+        expect = LiveSlot(make_env(cfg), seed=later[k]).start(10 + k)
+        assert np.array_equal(after[k].obs, expect.obs) and after[k].key == (10 + k, 0)
+        assert not np.array_equal(after[k].obs, before[k].obs)  # not the first sitting's start
+
+
+def test_a_resumed_sitting_reseeds_the_workers_it_started_instead_of_starting_them_again(tmp_path):
+    first = Trainer(corridor(tmp_path, "env_processes=1", "log.checkpoint_every=1"))
+    try:
+        first.run()
+    finally:
+        first.close()
+    resumed = Trainer(corridor(tmp_path, "env_processes=1", "total_frames=640"))
+    try:
+        pids = [p.pid for p in resumed.pool._procs]
+        resumed.load_checkpoint()
+        assert [p.pid for p in resumed.pool._procs] == pids and all(p.is_alive() for p in resumed.pool._procs)
+        resumed.run()
+        assert resumed.learner.updates == 5
+    finally:
+        resumed.close()

@@ -12,7 +12,7 @@ protocol: per slot, not per vector, because only the slots that are live this tu
 playing a D_R or D_V episode has nothing to step), and with no auto-reset, because a new episode
 starts when the coordinator picks a live source for it. Each slot keeps its seed (``seed * 1000 +
 k``) and its env runs the same calls in the same order as in one process, so the episodes are the
-same ones.
+same ones. A resumed sitting gives the slots new seeds in the running workers (:meth:`EnvWorkers.reseed`).
 
 Errors raised by a slot in its worker (:class:`~ppod_ros.algo.sources.StepError`,
 :class:`~ppod_ros.algo.sources.InvalidAction`, an env's own) are raised again in the trainer. A
@@ -56,7 +56,11 @@ def _worker(conn, cfg, seeds: dict[int, int]) -> None:
             out: list[tuple[int, Any]] = []
             for op, slot, arg in cmds:
                 try:
-                    out.append((slot, slots[slot].start(arg) if op == "start" else slots[slot].step(arg)))
+                    if op == "reseed":  # the same env, its next reset seeded with ``arg``
+                        slots[slot] = LiveSlot(slots[slot].env, seed=arg)
+                        out.append((slot, None))
+                    else:
+                        out.append((slot, slots[slot].start(arg) if op == "start" else slots[slot].step(arg)))
                 except Exception as exc:  # noqa: BLE001 - raised again in the trainer
                     out.append((slot, exc))
             conn.send(out)
@@ -152,6 +156,9 @@ class EnvWorkers:
             if isinstance(res, BaseException):
                 error = error or res
                 continue
+            if res is None:  # a reseed: the slot waits for its next start
+                self.slots[slot].done = True
+                continue
             out[slot] = res
             self.slots[slot].done = res.done
         self._outstanding[w] -= 1
@@ -166,6 +173,19 @@ class EnvWorkers:
         if error is not None:
             raise error
         return out
+
+    def reseed(self, seeds: dict[int, int]) -> None:
+        """Give the slots ``seeds`` (slot -> env seed) for their next reset, in the running workers
+        (a resumed sitting's new start positions, without starting the processes again). Any
+        episode a slot was playing is dropped; each slot waits for its next start."""
+        if self.busy or any(self._queued):
+            raise RuntimeError("reseed with steps in flight: collect them first")
+        unknown = sorted(set(seeds) - set(self._owner))
+        if unknown:
+            raise KeyError(f"no live slot {unknown} in these workers")
+        for slot, seed in seeds.items():
+            self.submit(slot, "reseed", int(seed))
+        self.collect()
 
     def close(self) -> None:
         for conn in self._conns:
