@@ -51,7 +51,8 @@ class SimNode(Node):
             raise ConfigError(
                 f"ros.mode realtime maps cmd_vel to the 9 discrete arena actions; {cfg.env_id} has {exp.action_space}"
             )
-        lives = {k: LiveSlot(exp.env(), seed=s) for k, s in live_seeds(cfg, range(first, first + num)).items()}
+        seeds = live_seeds(cfg, range(first, first + num), ros.sitting, ros.restarts)
+        lives = {k: LiveSlot(exp.env(), seed=s) for k, s in seeds.items()}
         self.session = SimSession(
             lives,
             self,

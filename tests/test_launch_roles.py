@@ -124,3 +124,21 @@ def test_bad_roles_slots_and_discovery_are_one_line_and_exit_2(capsys, monkeypat
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "SUBNET")
     assert launch.main([config]) == 2
     assert "pass --discovery subnet" in capsys.readouterr().err
+
+
+def test_a_respawned_node_resumes_and_a_respawned_sim_starts_from_new_positions(cfg, tmp_path):
+    from ppod_ros.algo.sources import live_seeds
+
+    launcher = launch.Launcher(launch.node_specs(cfg), tmp_path / "params.yaml", {}, None, out=sys.stderr)
+    first = {c.spec.name: launcher.command(c) for c in launcher.children}
+    assert not any("ros.resume:=true" in a or "ros.restarts:=" in " ".join(a) for a in first.values())
+    for c in launcher.children:
+        c.respawns = 2
+    again = {c.spec.name: launcher.command(c) for c in launcher.children}
+    assert again["replay_node"][-2:] == again["learner_node"][-2:] == ["-p", "ros.resume:=true"]
+    assert again["sim_node"][-2:] == ["-p", "ros.restarts:=2"] and "ros.resume:=true" not in again["sim_node"]
+    # what the sim_node makes of it: every slot's seed new, and new at each restart
+    seeds = [live_seeds(cfg, range(4), 0, r) for r in (0, 1, 2)]
+    assert seeds[0] == {k: cfg.seed * 1000 + k for k in range(4)}
+    assert len({s for d in seeds for s in d.values()}) == 12
+    assert live_seeds(cfg, range(4), 5) != live_seeds(cfg, range(4), 5, 1)  # a resumed stack's sims, restarted

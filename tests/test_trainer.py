@@ -275,6 +275,28 @@ def test_bc_baseline_learns_from_the_demo(tmp_path):
     assert res["demos"] == 1 and res["success_rate"] >= 0.9
 
 
+def test_evaluation_counts_how_the_episodes_ended(tmp_path):
+    """success / failed (the task ended it) / time_limit (truncated), one of each by the seed."""
+    import gymnasium as gym
+
+    from ppod_ros.algo.bc import evaluate_policy
+    from ppod_ros.experiment import build
+
+    class ByTheSeed(gym.Wrapper):
+        def reset(self, *, seed=None, options=None):
+            self.kind = seed % 3
+            return self.env.reset(seed=seed, options=options)
+
+        def step(self, action):
+            obs, _, _, _, info = self.env.step(action)
+            return obs, float(self.kind == 0), self.kind < 2, self.kind == 2, info
+
+    exp = build(cfg_for("test_corridor.yaml", tmp_path), log=lambda *_: None)
+    res = evaluate_policy(exp.learner(1), ByTheSeed(exp.env()), episodes=7, seed=0)
+    assert res["endings"] == {"success": 3, "failed": 2, "time_limit": 2}
+    assert res["successes"] == [True, False, False] * 2 + [True] and sum(res["endings"].values()) == 7
+
+
 def test_ppod_eval_runs_a_trained_policy_on_unseen_seeds(tmp_path, capsys):
     from ppod_ros.tools.cli import main as cli
 

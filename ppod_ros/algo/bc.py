@@ -97,11 +97,13 @@ def evaluate_policy(
     observer=None,
 ) -> dict:
     """Run the policy for ``episodes`` live episodes on seeds ``seed, seed + 1, ...``: success rate,
-    mean return, mean and median episode length, and per episode whether it succeeded.
-    ``observer(i, env, obs)``, if given, sees episode ``i``'s every observation (after the reset and
+    mean return, mean and median episode length, per episode whether it succeeded, and how the
+    episodes ended (``endings``: success, failed (ended by the task without success) or time_limit
+    (truncated)). ``observer(i, env, obs)``, if given, sees episode ``i``'s every observation (after the reset and
     after each step), e.g. to keep frames or the simulator's state."""
     model = learner.model
     rets, succ, lengths = [], [], []
+    endings = {"success": 0, "failed": 0, "time_limit": 0}
     for i in range(episodes):
         obs, _ = env.reset(seed=seed + i)
         if observer is not None:
@@ -126,6 +128,7 @@ def evaluate_policy(
         rets.append(ret)
         succ.append(ret > success_threshold)
         lengths.append(n)
+        endings["success" if succ[-1] else "time_limit" if trunc and not term else "failed"] += 1
     return {
         "mean_return": float(np.mean(rets)),
         "success_rate": float(np.mean(succ)),
@@ -133,6 +136,7 @@ def evaluate_policy(
         "mean_length": float(np.mean(lengths)),
         "median_length": float(np.median(lengths)),
         "successes": [bool(x) for x in succ],
+        "endings": endings,
     }
 
 

@@ -60,17 +60,16 @@ def check_action(action_space, action: np.ndarray):
     raise InvalidAction(f"unsupported action space {action_space}")
 
 
-def live_seeds(cfg, slots: Iterable[int], sitting: int = 0) -> dict[int, int]:
+def live_seeds(cfg, slots: Iterable[int], sitting: int = 0, restarts: int = 0) -> dict[int, int]:
     """Slot ``k``'s env seed, the same in ``ppod train`` and in every sim_node: ``seed * 1000 + k``.
     A run resumed without its running world (``ppod train --resume`` of a PyBullet task) passes a
-    ``sitting`` other than 0 (the learner's updates), which gives every slot a new seed drawn from
-    both, so that the resumed sitting does not replay the first sitting's start positions."""
-    if sitting == 0:
+    ``sitting`` other than 0 (the learner's updates), and a sim_node the launcher restarted passes
+    its ``restarts``: either gives every slot a new seed drawn from them all, so that the episodes
+    do not begin again from the first start positions."""
+    if sitting == 0 and restarts == 0:
         return {int(k): cfg.seed * 1000 + int(k) for k in slots}
-    return {
-        int(k): int(np.random.SeedSequence([cfg.seed * 1000 + int(k), int(sitting)]).generate_state(1)[0])
-        for k in slots
-    }
+    tail = [int(sitting)] if restarts == 0 else [int(sitting), int(restarts)]
+    return {int(k): int(np.random.SeedSequence([cfg.seed * 1000 + int(k), *tail]).generate_state(1)[0]) for k in slots}
 
 
 class LiveSlot:

@@ -163,6 +163,10 @@ class RosConfig:
     """sim_node: first slot this process hosts"""
     num_slots: int = -1
     """sim_node: how many slots it hosts; -1: first_slot .. num_envs-1"""
+    sitting: int = 0
+    """sim_node: 0 starts slot k from seed*1000+k; another number from new start positions (a stack resumed by hand)"""
+    restarts: int = 0
+    """sim_node: how often the launcher has restarted it (the launcher sets it): new start positions each time"""
     mode: str = "lockstep"
     """sim_node: lockstep (steps on the learner's action) or realtime (tele-op: steps at rate_hz on cmd_vel)"""
     rate_hz: float = 10.0

@@ -6,14 +6,15 @@ rl-zoo's ``enjoy``).
     ppod eval runs/one_box_easy_mini --weights runs/one_box_easy_mini/snapshots/model_000200704.pt
 
 The run's configuration comes from ``RUN_DIR/config.yaml`` (written by ``ppod train``) or
-``RUN_DIR/launch_params.yaml`` (written by ``ppod launch``), the weights from ``checkpoint.pt`` (the
-learner of any online algorithm) or ``bc_model.pt`` (BC). The policy acts on its mode
+``RUN_DIR/launch_params.yaml`` (written by ``ppod launch``), the weights from ``checkpoint.pt``
+(the learner of any online algorithm) or ``bc_model.pt`` (BC). The policy acts on its mode
 (``--deterministic``, the default, as in SB3's ``evaluate_policy``) unless ``--stochastic``; the
 episodes use seeds ``--seed, --seed + 1, ...``, which no training slot used (those are
-``seed * 1000 + k``). Prints success rate, mean return and the mean and median episode length as
-JSON; ``--out FILE`` saves them. ``--weights`` evaluates another file of the run instead (a
-snapshot kept with ``log.snapshot_every``: the policy at that point of training). On arena tasks
-the JSON also has each episode's box positions (``box_starts``) and the success per box layout
+``seed * 1000 + k``). Prints success rate, mean return, the mean and median episode length and how the
+episodes ended (``endings``: success, failed, time_limit) as JSON; ``--out FILE`` saves them.
+``--weights`` evaluates another file of the run instead (a snapshot kept with
+``log.snapshot_every``: the policy at that point of training). On arena tasks the JSON also has
+each episode's box positions (``box_starts``) and the success per box layout
 (``success_by_boxes``): whether the policy solves layouts its demonstration did not show.
 
 Pictures: ``--video PATH`` saves the first episode as the policy saw it (camera tasks), a GIF for

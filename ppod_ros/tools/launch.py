@@ -18,7 +18,8 @@ available from the wheels).
 * A node that dies is reported with its exit code; exit code 2 (a configuration error) stops the
   stack; otherwise, with ``--respawn`` (or ``ros.respawn: true``) it is restarted after
   ``ros.respawn_delay`` s (replay_node and learner_node with ``ros.resume:=true``, so they
-  continue from ``run_dir``); without, the stack is stopped and the launcher exits with code 1.
+  continue from ``run_dir``; a sim_node with ``ros.restarts:=N``, so its episodes begin from new
+  start positions, not the first ones again); without, the stack is stopped and the launcher exits with code 1.
 * When ``learner_node`` exits with code 0 (frame budget reached) the other nodes are stopped and the
   launcher exits with 0.
 
@@ -91,6 +92,7 @@ class NodeSpec:
     module: str  # 'sim_node.node'
     extra: list[str] = field(default_factory=list)  # more --ros-args
     resume_on_respawn: bool = False
+    reseed_on_respawn: bool = False  # a sim_node: its restarts count goes with it (new start positions)
     argv: list[str] | None = None  # a program that is not a node (the discovery server): run as is
     env: dict[str, str] = field(default_factory=dict)  # added to the stack's environment
 
@@ -177,6 +179,8 @@ class Launcher:
         ]
         if child.respawns and s.resume_on_respawn:
             cmd += ["-p", "ros.resume:=true"]
+        if child.respawns and s.reseed_on_respawn:
+            cmd += ["-p", f"ros.restarts:={child.respawns}"]
         return cmd
 
     def start(self, child: _Child) -> None:
@@ -349,7 +353,7 @@ def node_specs(
                 name = "sim_node" if len(parts) == 1 else f"sim_node_{i}"
             extra = [] if part == list(range(cfg.num_envs)) else ["-p", f"ros.first_slot:={part[0]}"]
             extra += [] if not extra else ["-p", f"ros.num_slots:={len(part)}"]
-            specs.append(NodeSpec(name, "sim_node.node", extra))
+            specs.append(NodeSpec(name, "sim_node.node", extra, reseed_on_respawn=True))
     if "learner" in roles:
         specs.append(NodeSpec("learner_node", "learner_node.node", resume_on_respawn=True))
     return specs
