@@ -275,6 +275,17 @@ def test_bc_baseline_learns_from_the_demo(tmp_path):
     assert res["demos"] == 1 and res["success_rate"] >= 0.9
 
 
+@pytest.mark.parametrize("anneal", [False, True])
+def test_the_learning_rate_is_fixed_or_decays_linearly_over_the_frame_budget(tmp_path, anneal):
+    small = ["num_envs=4", "ppo.num_steps=32", "total_frames=512", "ppo.lr=0.001", f"ppo.anneal_lr={anneal}"]
+    t = Trainer(cfg_for("test_corridor.yaml", tmp_path, *small))
+    t.run()
+    lrs = [r["lr"] for r in t.history]
+    # 128 frames an update: 0, 128, 256 and 384 of the 512 trained on before each
+    assert lrs == pytest.approx([0.001, 0.00075, 0.0005, 0.00025] if anneal else [0.001] * 4, rel=1e-9, abs=0)
+    assert t.learner.stats()["lr"] == lrs[-1] and "loss/lr" not in t.learner.stats()
+
+
 def test_evaluation_counts_how_the_episodes_ended(tmp_path):
     """success / failed (the task ended it) / time_limit (truncated), one of each by the seed."""
     import gymnasium as gym

@@ -286,7 +286,11 @@ class Learner:
         if self.reward_transform is not None:
             self.reward_transform(storage)
         storage.compute_returns(last, self.gamma, self.lam)
+        if self.ppo.cfg.anneal_lr:  # by the frames trained on before this rollout: 1 at the first update
+            before = self.frames - int(storage.ptr.sum())
+            self.ppo.set_lr(float(self.ppo.cfg.lr) * max(0.0, 1.0 - before / max(self.total_frames, 1)))
         self.last_update_stats = self.ppo.update(storage)
+        self.last_update_stats["lr"] = float(self.ppo.optimizer.param_groups[0]["lr"])
         self.storage.reset()
 
     def update_without(self, quiet) -> dict[int, ActionMsg]:
@@ -373,7 +377,7 @@ class Learner:
             "partial_updates": self.partial_updates,
             "dropped_rows": self.dropped_rows,
         }
-        s.update({f"loss/{k}": v for k, v in self.last_update_stats.items()})
+        s.update({f"loss/{k}" if k != "lr" else k: v for k, v in self.last_update_stats.items()})
         return s
 
     def state_dict(self) -> dict:

@@ -55,6 +55,8 @@ class PPOConfig:
     """GAE lambda"""
     lr: float = 3e-4
     """Adam learning rate"""
+    anneal_lr: bool = False
+    """decay lr linearly to 0 over total_frames (CleanRL's anneal_lr); false: fixed, as in the paper"""
     adam_eps: float = 1e-5
     """Adam epsilon"""
     entropy_coef: float = 0.0
