@@ -149,3 +149,9 @@ def test_coerce_float_from_string_and_rejects_non_integer():
     assert isinstance(cfg.ppo.lr, float) and cfg.ppo.lr == 1e-5
     with pytest.raises(ConfigError, match="ppo.epochs"):
         from_dict({"ppo": {"epochs": 1.5}})
+
+
+def test_a_negative_sitting_or_restart_count_is_a_config_error():
+    for key in ("ros.sitting", "ros.restarts"):
+        with pytest.raises(ConfigError, match="ros.sitting and ros.restarts must be >= 0"):
+            load_config(None, [f"{key}=-1"])

@@ -284,6 +284,12 @@ def test_the_learning_rate_is_fixed_or_decays_linearly_over_the_frame_budget(tmp
     # 128 frames an update: 0, 128, 256 and 384 of the 512 trained on before each
     assert lrs == pytest.approx([0.001, 0.00075, 0.0005, 0.00025] if anneal else [0.001] * 4, rel=1e-9, abs=0)
     assert t.learner.stats()["lr"] == lrs[-1] and "loss/lr" not in t.learner.stats()
+    t.save_checkpoint()
+    # a resume trains at the config's rate, not at the one the saved optimizer had
+    resumed = Trainer(cfg_for("test_corridor.yaml", tmp_path, *small[:-1], "total_frames=640", "ppo.lr=0.002"))
+    resumed.load_checkpoint()
+    resumed.run()
+    assert resumed.history[-1]["lr"] == pytest.approx(0.002, rel=1e-9, abs=0)
 
 
 def test_evaluation_counts_how_the_episodes_ended(tmp_path):

@@ -286,9 +286,12 @@ class Learner:
         if self.reward_transform is not None:
             self.reward_transform(storage)
         storage.compute_returns(last, self.gamma, self.lam)
-        if self.ppo.cfg.anneal_lr:  # by the frames trained on before this rollout: 1 at the first update
-            before = self.frames - int(storage.ptr.sum())
-            self.ppo.set_lr(float(self.ppo.cfg.lr) * max(0.0, 1.0 - before / max(self.total_frames, 1)))
+        # ppo.lr, set at every update (a resumed optimizer keeps the rate it was saved with); with
+        # anneal_lr scaled by the share of the budget left before this rollout: 1 at the first update
+        frac = 1.0
+        if self.ppo.cfg.anneal_lr:
+            frac = max(0.0, 1.0 - (self.frames - int(storage.ptr.sum())) / max(self.total_frames, 1))
+        self.ppo.set_lr(float(self.ppo.cfg.lr) * frac)
         self.last_update_stats = self.ppo.update(storage)
         self.last_update_stats["lr"] = float(self.ppo.optimizer.param_groups[0]["lr"])
         self.storage.reset()

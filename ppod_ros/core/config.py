@@ -56,7 +56,7 @@ class PPOConfig:
     lr: float = 3e-4
     """Adam learning rate"""
     anneal_lr: bool = False
-    """decay lr linearly to 0 over total_frames (CleanRL's anneal_lr); false: fixed, as in the paper"""
+    """decay lr linearly to 0 at total_frames (CleanRL's anneal_lr; resuming to a larger budget raises it)"""
     adam_eps: float = 1e-5
     """Adam epsilon"""
     entropy_coef: float = 0.0
@@ -166,7 +166,7 @@ class RosConfig:
     num_slots: int = -1
     """sim_node: how many slots it hosts; -1: first_slot .. num_envs-1"""
     sitting: int = 0
-    """sim_node: 0 starts slot k from seed*1000+k; another number from new start positions (a stack resumed by hand)"""
+    """sim_node: 0 (and no restarts) starts slot k from seed*1000+k; each other number from new start positions"""
     restarts: int = 0
     """sim_node: how often the launcher has restarted it (the launcher sets it): new start positions each time"""
     mode: str = "lockstep"
@@ -464,6 +464,8 @@ def validate(cfg: Config) -> None:
         raise ConfigError("num_envs must be >= 1")
     if cfg.ppo.num_steps < 1 or cfg.ppo.num_minibatches < 1:
         raise ConfigError("ppo.num_steps and ppo.num_minibatches must be >= 1")
+    if cfg.ros.sitting < 0 or cfg.ros.restarts < 0:
+        raise ConfigError(f"ros.sitting and ros.restarts must be >= 0 (got {cfg.ros.sitting}, {cfg.ros.restarts})")
     if cfg.ros.mode not in ("lockstep", "realtime"):
         raise ConfigError(f"ros.mode must be 'lockstep' or 'realtime' (got '{cfg.ros.mode}')")
     if cfg.model.kind not in ("", "mlp", "cnn_gru"):

@@ -18,10 +18,10 @@ Who drives (``--teleop``):
 
 * ``scripted``: the arena tasks' privileged tele-operator (:class:`ppod_ros.envs.teleop.ArenaTeleop`)
   drives through ``cmd_vel``. It reads the privileged state from a *shadow* env: a second copy of
-  the task, seeded like the simulator's slot (``seed * 1000 + slot``), stepped with every action
-  the simulator reports as executed. The shadow's observation is compared with the simulator's at
-  every step, so a simulator that did not start fresh with the same config is reported, not
-  silently recorded.
+  the task, seeded like the simulator's slot (``live_seeds``: ``seed * 1000 + slot`` on a fresh
+  sim), stepped with every action the simulator reports as executed. The shadow's observation is
+  compared with the simulator's at every step, so a simulator that did not start fresh with the
+  same config is reported, not silently recorded.
 * ``none``: any other ``cmd_vel`` publisher (a joystick node, a script).
 
 The transport-free part lives in :mod:`ppod_ros.core.sessions.capture`: :class:`DemoWriter` (step
@@ -94,12 +94,14 @@ class ShadowTeleop:
     """
 
     def __init__(self, cfg: Config, slot: int = 0):
+        from ppod_ros.algo.sources import live_seeds
         from ppod_ros.envs.teleop import ArenaTeleop
         from ppod_ros.experiment import make_env
 
         self.env = make_env(cfg)
         self.op = ArenaTeleop.for_env(self.env.unwrapped)
-        self.seed = int(cfg.seed) * 1000 + int(slot)  # sim_node's seeding of slot k
+        # sim_node's seeding of slot k
+        self.seed = live_seeds(cfg, [slot], cfg.ros.sitting, cfg.ros.restarts)[int(slot)]
         self._seeded = False
         self.episode_seed: int | None = None  # the reset seed of the current episode, if it had one
         self.info: dict = {}
