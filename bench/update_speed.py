@@ -7,10 +7,11 @@ The rollout storage is filled with random frames, actions and returns (the updat
 depend on the values), then ``PPO.update`` runs ``--reps`` times; the first pass also pays for the
 memory the process touches for the first time, the later ones are the steady state. For each
 update: wall-clock seconds, user and system CPU seconds and minor page faults of the process
-(``getrusage``), and the mean loss (the same in every variant, to float round-off: the variants
-change speed only). ``act`` is the median of 100 ``model.act`` calls on one batch of ``num_envs``
-frames; the last variant also times it under ``torch.inference_mode`` and with the CNN's weights
-in ``channels_last`` (two acting levers that were tried and not kept).
+(``getrusage``), and the mean loss (the same in every variant to float round-off, but for
+``+bf16``: the variants change speed only). ``act`` is the median of 100 ``model.act`` calls on
+one batch of ``num_envs`` frames; the ``+spin`` variant also times it under
+``torch.inference_mode`` and with the CNN's weights in ``channels_last`` (two acting levers that
+were tried and not kept).
 
 Variants, cumulative, each the one above plus one lever:
 
@@ -19,7 +20,9 @@ Variants, cumulative, each the one above plus one lever:
   spinning (``GOMP_SPINCOUNT`` unset);
 * ``+allocator``: ``tune_allocator()`` and the CNN in chunks of 16 MB of frames;
 * ``+gru``: ``masked_gru``, the GRU with its own backward pass;
-* ``+spin``: ``GOMP_SPINCOUNT=1000`` (what ``ppod`` sets when it is unset).
+* ``+spin``: ``GOMP_SPINCOUNT=1000`` (what ``ppod`` sets when it is unset);
+* ``+bf16``: ``model.cnn_precision: bfloat16``, the CNN under bfloat16 autocast (opt-in: it
+  changes the numbers, so its loss differs from the others by bfloat16's round-off).
 
 Results are printed and saved to ``bench/results/update_speed.json`` with the load average.
 Run it alone on the machine.
@@ -43,6 +46,7 @@ VARIANTS = {
     "+allocator": {"tune": True, "chunk": 16 << 20, "fast_gru": False, "spin": None},
     "+gru": {"tune": True, "chunk": 16 << 20, "fast_gru": True, "spin": None},
     "+spin": {"tune": True, "chunk": 16 << 20, "fast_gru": True, "spin": "1000"},
+    "+bf16": {"tune": True, "chunk": 16 << 20, "fast_gru": True, "spin": "1000", "cnn_precision": "bfloat16"},
 }
 
 
@@ -64,7 +68,10 @@ def worker(config: str, variant: dict, reps: int, args_acting: bool = False) -> 
         experiment.tune_allocator = lambda: False  # the factory calls it for camera tasks
     CnnGruActorCritic.encode_chunk_bytes = variant["chunk"] or (1 << 62)
     CnnGruActorCritic.fast_gru = variant["fast_gru"]
-    cfg = load_config(ROOT / config, ["log.tensorboard=false", "run_dir=/tmp/update_speed"])
+    precision = variant.get("cnn_precision", "float32")
+    cfg = load_config(
+        ROOT / config, ["log.tensorboard=false", "run_dir=/tmp/update_speed", f"model.cnn_precision={precision}"]
+    )
     exp = experiment.build(cfg, log=lambda s: None)
     learner = exp.learner(cfg.num_envs)
     st, model = learner.storage, learner.model

@@ -253,6 +253,24 @@ def test_cnn_in_chunks_gives_the_same_features_as_one_pass():
     assert chunked.shape == whole.shape and torch.allclose(chunked, whole, atol=1e-6)
 
 
+def test_a_bfloat16_cnn_is_the_float32_one_to_bfloat16_round_off_and_trains():
+    import dataclasses
+
+    f32 = build_model(SMALL_IMG, np.uint8, Discrete(9), SMALL_CFG)
+    b16 = build_model(SMALL_IMG, np.uint8, Discrete(9), dataclasses.replace(SMALL_CFG, cnn_precision="bfloat16"))
+    b16.load_state_dict(f32.state_dict())
+    obs = torch.randint(0, 256, (16, *SMALL_IMG), dtype=torch.uint8)
+    with torch.no_grad():
+        a, b = f32._encode(obs), b16._encode(obs)
+    assert b.dtype == torch.float32 and all(p.dtype == torch.float32 for p in b16.parameters())
+    assert not torch.equal(a, b)  # it did run in bfloat16 (8 bits of mantissa)
+    assert torch.allclose(a, b, rtol=0.05, atol=0.05 * float(a.abs().max()))
+    out = b16.evaluate(obs.unsqueeze(1), b16.initial_state(1), torch.ones(16, 1), torch.zeros(16, 1, 1))
+    (out["logp"].sum() + out["value"].sum()).backward()
+    grads = [p.grad for p in b16.cnn.parameters()]
+    assert all(g is not None and g.dtype == torch.float32 and torch.isfinite(g).all() for g in grads)
+
+
 def test_evaluate_with_the_fast_gru_equals_evaluate_with_nn_gru():
     m = build_model(SMALL_IMG, np.uint8, Discrete(9), SMALL_CFG)
     rng = np.random.default_rng(3)

@@ -421,6 +421,10 @@ class CnnGruActorCritic(ActorCritic):
 
     def _encode_frames(self, x: torch.Tensor) -> torch.Tensor:
         x = x.float().div_(255.0) if x.dtype == torch.uint8 else x.float()
+        if self.cfg.cnn_precision == "bfloat16":  # the convolutions and fc in bfloat16, float32 out
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                y = self.fc(self.cnn(x.permute(0, 3, 1, 2)))
+            return y.float()
         return self.fc(self.cnn(x.permute(0, 3, 1, 2)))
 
     def _features_step(self, obs, hidden, starts):

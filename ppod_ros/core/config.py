@@ -85,6 +85,8 @@ class ModelConfig:
     """GRU state size of the CNN+GRU model"""
     cnn_features: int = 512
     """features out of the Nature CNN (CNN+GRU model)"""
+    cnn_precision: str = "float32"
+    """float32 | bfloat16: the Nature CNN's arithmetic (bfloat16: autocast, for CPUs with AMX); the GRU stays float32"""
     log_std_init: float = 0.0
     """initial log standard deviation of a continuous policy"""
     frame_stack: int = 1
@@ -468,6 +470,8 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"ros.sitting and ros.restarts must be >= 0 (got {cfg.ros.sitting}, {cfg.ros.restarts})")
     if cfg.ros.mode not in ("lockstep", "realtime"):
         raise ConfigError(f"ros.mode must be 'lockstep' or 'realtime' (got '{cfg.ros.mode}')")
+    if cfg.model.cnn_precision not in ("float32", "bfloat16"):
+        raise ConfigError(f"model.cnn_precision must be 'float32' or 'bfloat16' (got '{cfg.model.cnn_precision}')")
     if cfg.model.kind not in ("", "mlp", "cnn_gru"):
         raise ConfigError(f"model.kind must be '', 'mlp' or 'cnn_gru' (got '{cfg.model.kind}')")
 
