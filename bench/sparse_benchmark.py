@@ -26,6 +26,12 @@ new summary)::
         --frames 3000000 --out bench/results/sparse_lunar_lander_rho
     .venv/bin/python bench/sparse_benchmark.py --methods ppod ppo_bc --seeds 0 1 2 3 4 --frames 3000000 \
         --best-rho-from bench/results/sparse_lunar_lander_rho/summary.json --out bench/results/sparse_lunar_lander_best
+
+The training curve samples the policy's actions. ``--evaluate N`` also runs each finished run's
+final policy on ``N`` unseen seeds (10000, 10001, ...) at its mode, as ``ppod eval`` does
+(``OUT/eval/<run>.json``, kept and skipped when present; a run copied from a sweep is found in the
+sweep's ``runs/``), and the summary gets ``eval_success`` and ``eval_endings`` (success, failed,
+time_limit) per method.
 """
 
 from __future__ import annotations
@@ -138,6 +144,24 @@ def frames_to(curve, level):
     return None
 
 
+def evaluate_runs(out: Path, keys: list[str], episodes: int, also_in: list[Path]) -> None:
+    """``OUT/eval/<key>.json``: the final policy of each run at its mode on ``episodes`` unseen seeds."""
+    from ppod_ros.tools.evaluate import evaluate
+
+    (out / "eval").mkdir(exist_ok=True)
+    for key in keys:
+        dest = out / "eval" / f"{key}.json"
+        if dest.exists():
+            continue
+        run_dir = next((d / key for d in [out / "runs", *also_in] if (d / key / "config.yaml").is_file()), None)
+        if run_dir is None:
+            print(f"{key}: no run folder to evaluate (looked in {out / 'runs'} and {also_in})", flush=True)
+            continue
+        res = evaluate(run_dir, episodes, 10_000)
+        dest.write_text(json.dumps(res, indent=1))
+        print(f"{key}: {res['success_rate']:.3f} at the mode on {episodes} unseen seeds, {res['endings']}", flush=True)
+
+
 def best_rho(sweep: dict[str, float]) -> float:
     """The rho with the highest mean final success (``sweep``: rho as text -> mean); ties: the smaller."""
     return float(min(sweep, key=lambda r: (-sweep[r], float(r))))
@@ -196,6 +220,12 @@ def summarise(
             "wall_s": [r["wall_s"] for r in runs],
             "rho": sorted({r["rho"] for r in runs if r.get("rho") is not None}) or None,
         }
+        evals = [out / "eval" / f"{run_key(m, r['seed'], rho)}.json" for r in runs]
+        if m != "bc" and any(e.exists() for e in evals):
+            ev = [json.loads(e.read_text()) if e.exists() else None for e in evals]
+            entry["eval_success"] = [None if e is None else e["success_rate"] for e in ev]
+            entry["eval_endings"] = [None if e is None else e.get("endings") for e in ev]
+            entry["eval_episodes"] = sorted({e["episodes"] for e in ev if e is not None})
         if not swept:
             summary["methods"][m] = {**entry, **({"best_rho": chosen[m]} if m in chosen else {})}
         else:  # a sweep: each rho's runs, the mean, and the best rho so far
@@ -241,6 +271,9 @@ def main() -> None:
     ap.add_argument("--rho", type=float, nargs="+", help="sweep replay.rho: each run of ppod / ppo_bc* once per value")
     ap.add_argument(
         "--best-rho-from", type=Path, metavar="SUMMARY", help="a sweep's summary.json: each method at its best rho"
+    )
+    ap.add_argument(
+        "--evaluate", type=int, default=0, metavar="N", help="also run each final policy on N unseen seeds, at its mode"
     )
     args = ap.parse_args()
     if args.rho and args.best_rho_from:
@@ -293,6 +326,9 @@ def main() -> None:
                 print(f"{key}: final success {r['final_success']:.2f}, {r['wall_s']:.0f} s", flush=True)
             except Exception as exc:  # noqa: BLE001 - report and go on with the other runs
                 print(f"{key} failed: {exc!r}", flush=True)
+    if args.evaluate > 0:
+        done = [run_key(*r) for r in runs if r[0] != "bc" and (out / f"{run_key(*r)}.json").exists()]
+        evaluate_runs(out, done, args.evaluate, [args.best_rho_from.parent / "runs"] if args.best_rho_from else [])
     summary = summarise(out, args.methods, args.seeds, args.frames, args.level, rhos, chosen)
     if args.best_rho_from:
         summary["best_rho_from"] = str(args.best_rho_from)
@@ -311,6 +347,10 @@ def main() -> None:
             fr = ", ".join("-" if x is None else f"{x:.2f}" for x in r["final_return"])
             ft = ", ".join("not reached" if x is None else f"{x / 1e6:.2f} M" for x in r[f"frames_to_{args.level}"])
             print(f"| {m} | {rho} | {len(r['seeds'])} | {fs} | {late} | {fr} | {ft} |")
+        if entry.get("eval_success"):
+            ev = [x for x in entry["eval_success"] if x is not None]
+            per = ", ".join("-" if x is None else f"{x:.3f}" for x in entry["eval_success"])
+            print(f"{m}: at the mode on {entry['eval_episodes']} unseen seeds: {per} (mean {np.mean(ev):.3f})")
         if "best_rho" in entry and "sweep" in entry:
             print(f"best rho for {m}: {entry['best_rho']:g} (mean final success per rho: {entry['sweep']})")
         if "warning" in entry:

@@ -44,3 +44,19 @@ def test_a_sweeps_summary_has_each_rho_and_its_late_mean(bench, tmp_path):
     assert entry["sweep"] == {"0.1": 0.6, "0.3": 0.5} and entry["best_rho"] == 0.1
     assert entry["by_rho"]["0.3"]["success_last_tenth"] == [pytest.approx(0.65)]
     assert "warning" not in entry and (tmp_path / "success.png").is_file()
+
+
+def test_the_summary_has_the_evaluation_at_the_mode_where_a_run_has_one(bench, tmp_path):
+    for seed in (0, 1):
+        run = {"method": "ppod", "seed": seed, "rho": 0.1, "wall_s": 1.0, "final_success": 0.5, "final_return": 0.5}
+        run["curve"] = run["return_curve"] = [[1000, 0.5]]
+        (tmp_path / f"ppod_s{seed}.json").write_text(json.dumps(run))
+    (tmp_path / "eval").mkdir()
+    endings = {"success": 9, "failed": 0, "time_limit": 1}
+    ev = {"success_rate": 0.9, "episodes": 10, "endings": endings}
+    (tmp_path / "eval" / "ppod_s1.json").write_text(json.dumps(ev))
+    entry = bench.summarise(tmp_path, ["ppod"], [0, 1], 1000, 0.85)["methods"]["ppod"]
+    assert entry["eval_success"] == [None, 0.9] and entry["eval_endings"] == [None, endings]
+    assert entry["eval_episodes"] == [10]
+    (tmp_path / "eval" / "ppod_s1.json").unlink()
+    assert "eval_success" not in bench.summarise(tmp_path, ["ppod"], [0, 1], 1000, 0.85)["methods"]["ppod"]
