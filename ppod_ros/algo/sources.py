@@ -68,8 +68,9 @@ def live_seeds(cfg, slots: Iterable[int], sitting: int = 0, restarts: int = 0) -
     do not begin again from the first start positions."""
     if sitting == 0 and restarts == 0:
         return {int(k): cfg.seed * 1000 + int(k) for k in slots}
-    tail = [int(sitting)] if restarts == 0 else [int(sitting), int(restarts)]
-    return {int(k): int(np.random.SeedSequence([cfg.seed * 1000 + int(k), *tail]).generate_state(1)[0]) for k in slots}
+    # SeedSequence pads its entropy with zeros, so restarts 0 gives the seeds [x, sitting] gave
+    more = [int(sitting), int(restarts)]
+    return {int(k): int(np.random.SeedSequence([cfg.seed * 1000 + int(k), *more]).generate_state(1)[0]) for k in slots}
 
 
 class LiveSlot:

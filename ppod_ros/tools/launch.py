@@ -19,7 +19,8 @@ available from the wheels).
   stack; otherwise, with ``--respawn`` (or ``ros.respawn: true``) it is restarted after
   ``ros.respawn_delay`` s (replay_node and learner_node with ``ros.resume:=true``, so they
   continue from ``run_dir``; a sim_node with ``ros.restarts:=N``, so its episodes begin from new
-  start positions, not the first ones again); without, the stack is stopped and the launcher exits with code 1.
+  start positions, not the first ones again); without, the stack is stopped and the launcher
+  exits with code 1.
 * When ``learner_node`` exits with code 0 (frame budget reached) the other nodes are stopped and the
   launcher exits with 0.
 
