@@ -142,3 +142,35 @@ def test_a_respawned_node_resumes_and_a_respawned_sim_starts_from_new_positions(
     assert seeds[0] == {k: cfg.seed * 1000 + k for k in range(4)}
     assert len({s for d in seeds for s in d.values()}) == 12
     assert live_seeds(cfg, range(4), 5) != live_seeds(cfg, range(4), 5, 1)  # a resumed stack's sims, restarted
+
+
+class _Learner:
+    def __init__(self, updates: int):
+        self.updates = updates
+
+    def state_dict(self) -> dict:
+        return {"updates": self.updates, "frames": 2048 * self.updates}
+
+
+def test_a_stack_resumed_by_hand_gives_its_sims_new_start_positions(cfg, tmp_path, monkeypatch, capsys):
+    from ppod_ros.algo.checkpoint import save_checkpoint
+
+    run_dir = tmp_path / "run"
+    resumed = dataclasses.replace(cfg, run_dir=str(run_dir), ros=dataclasses.replace(cfg.ros, resume=True))
+    assert launch.resumed_sitting(resumed) == 0  # nothing saved yet: a fresh run's first positions
+    run_dir.mkdir()
+    save_checkpoint(run_dir / "checkpoint.pt", _Learner(37), history=[])
+    assert launch.resumed_sitting(resumed) == 37  # the number `ppod train --resume` reseeds with
+    assert launch.resumed_sitting(dataclasses.replace(resumed, ros=cfg.ros)) == 0  # not a resume
+    mine = dataclasses.replace(resumed, ros=dataclasses.replace(resumed.ros, sitting=5))
+    assert launch.resumed_sitting(mine) == 5  # the user's own number wins
+
+    # through the command line: the parameter file every node reads carries it, and it is said
+    monkeypatch.setattr(launch.Launcher, "run", lambda self, install_signals=True: 0)
+    config = str(REPO / "config" / "test_corridor.yaml")
+    argv = [config, "--set", f"run_dir={run_dir}", "--set", "ros.resume=true"]
+    assert launch.main(argv) == 0
+    assert load_config(run_dir / "launch_params.yaml").ros.sitting == 37
+    assert "resumed at update 37" in capsys.readouterr().out
+    assert launch.main([*argv, "--nodes", "replay,learner"]) == 0  # no sim here: nothing to reseed
+    assert load_config(run_dir / "launch_params.yaml").ros.sitting == 0

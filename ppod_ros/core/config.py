@@ -168,7 +168,7 @@ class RosConfig:
     num_slots: int = -1
     """sim_node: how many slots it hosts; -1: first_slot .. num_envs-1"""
     sitting: int = 0
-    """sim_node: 0 (and no restarts) starts slot k from seed*1000+k; each other number from new start positions"""
+    """sim_node: 0 (no restarts) starts slot k from seed*1000+k, others from new positions; a resumed launch sets it"""
     restarts: int = 0
     """sim_node: how often the launcher has restarted it (the launcher sets it): new start positions each time"""
     mode: str = "lockstep"

@@ -21,6 +21,8 @@ available from the wheels).
   continue from ``run_dir``; a sim_node with ``ros.restarts:=N``, so its episodes begin from new
   start positions, not the first ones again); without, the stack is stopped and the launcher
   exits with code 1.
+* A stack resumed by hand (``ros.resume``) gives its sims ``ros.sitting`` = the learner's updates
+  in ``run_dir/checkpoint.pt`` (:func:`resumed_sitting`) unless the config sets it.
 * When ``learner_node`` exits with code 0 (frame budget reached) the other nodes are stopped and the
   launcher exits with 0.
 
@@ -360,6 +362,23 @@ def node_specs(
     return specs
 
 
+def resumed_sitting(cfg: Config) -> int:
+    """The ``ros.sitting`` this machine's sims start with: the one the config sets, else, for a stack
+    resumed by hand (``ros.resume``), the learner's updates in ``run_dir/checkpoint.pt``, the number
+    ``ppod train --resume`` reseeds its slots with, so that the slots begin from new start positions
+    rather than replay the first sitting's. 0 (a fresh sim) when there is no checkpoint on this
+    machine (a sim-only machine of a multi-host run: set ``ros.sitting`` there by hand)."""
+    if not cfg.ros.resume or cfg.ros.sitting:
+        return cfg.ros.sitting
+    path = Path(cfg.run_dir) / "checkpoint.pt"
+    if not path.is_file():
+        return 0
+    import torch
+
+    state = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
+    return int(state["learner"]["updates"])
+
+
 def main(argv: list[str] | None = None) -> int:
     from ppod_ros.core.config import add_override_arguments, overrides_from_args
 
@@ -434,6 +453,17 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     if args.respawn:
         cfg = dataclasses.replace(cfg, ros=dataclasses.replace(cfg.ros, respawn=True))
+    resumed = ""
+    if "sim" in roles:
+        try:
+            sitting = resumed_sitting(cfg)
+        except Exception as exc:  # an unreadable checkpoint: the learner says what is wrong with it
+            why = f"ppod launch: cannot read the checkpoint's updates ({exc}); ros.sitting stays {cfg.ros.sitting}"
+            print(why, file=sys.stderr)
+            sitting = cfg.ros.sitting
+        if sitting != cfg.ros.sitting:
+            cfg = dataclasses.replace(cfg, ros=dataclasses.replace(cfg.ros, sitting=sitting))
+            resumed = f"resumed at update {sitting}: the sims begin from new start positions (ros.sitting {sitting})"
     env["ROS_DOMAIN_ID"] = str(domain)
     run_dir = Path(cfg.run_dir)
     params = write_params_file(
@@ -456,6 +486,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{cfg.algo} on {cfg.env_id}, {cfg.num_envs} slots{part}; ROS_DOMAIN_ID={domain}, "
         f"{describe_discovery(env)}; run_dir {run_dir}; parameters {params}"
     )
+    if resumed:
+        launcher.say(resumed)
     if args.discovery != "local":
         launcher.say(f"discovery widened beyond this machine on purpose (--discovery {args.discovery})")
     return launcher.run()
