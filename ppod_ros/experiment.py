@@ -46,6 +46,9 @@ if TYPE_CHECKING:  # torch is imported by the parts that use it: the sim and rep
 
 Log = Callable[[str], None]
 
+#: the learner's checkpoint in ``run_dir`` (``ppod train`` and ``learner_node`` write the same file)
+CHECKPOINT_NAME = "checkpoint.pt"
+
 
 def torch_threads(cfg: Config, obs_space: gym.spaces.Space, shares_machine: bool) -> int | None:
     """The torch intra-op thread count; ``None`` keeps torch's default.
@@ -355,7 +358,7 @@ class Experiment:
 
     @property
     def checkpoint_path(self) -> Path:
-        return self.run_dir / "checkpoint.pt"
+        return self.run_dir / CHECKPOINT_NAME
 
     @property
     def bc_model_path(self) -> Path:

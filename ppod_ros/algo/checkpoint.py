@@ -39,3 +39,9 @@ def load_checkpoint(path: Path, learner) -> dict:
     state = torch.load(Path(path), weights_only=False)
     learner.load_state_dict(state["learner"])
     return state
+
+
+def saved_updates(path: Path) -> int:
+    """The learner's update count in the checkpoint at ``path`` (what a resume continues from)."""
+    state = torch.load(Path(path), map_location="cpu", weights_only=False, mmap=True)
+    return int(state["learner"]["updates"])

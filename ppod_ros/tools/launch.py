@@ -370,13 +370,14 @@ def resumed_sitting(cfg: Config) -> int:
     machine (a sim-only machine of a multi-host run: set ``ros.sitting`` there by hand)."""
     if not cfg.ros.resume or cfg.ros.sitting:
         return cfg.ros.sitting
-    path = Path(cfg.run_dir) / "checkpoint.pt"
+    from ppod_ros.experiment import CHECKPOINT_NAME
+
+    path = Path(cfg.run_dir) / CHECKPOINT_NAME
     if not path.is_file():
         return 0
-    import torch
+    from ppod_ros.algo.checkpoint import saved_updates
 
-    state = torch.load(path, map_location="cpu", weights_only=False, mmap=True)
-    return int(state["learner"]["updates"])
+    return saved_updates(path)
 
 
 def main(argv: list[str] | None = None) -> int:
