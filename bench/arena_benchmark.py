@@ -210,6 +210,28 @@ def frames_to(history, level: float, window: int = 100):
     return next((h["frames"] for h in full_windows(history, window) if h["success_rate"] >= level), None)
 
 
+def success_band(runs: list[dict], points: int = 101):
+    """The mean, min and max success over the seeds on a common frame grid, as the paper's figures
+    draw them. Each point counts only the runs that reached it, so a seed carried on further than
+    the others does not hold theirs at their last value."""
+    grid = np.linspace(0, max(r["frames"] for r in runs), points)
+    curves = np.array(
+        [
+            np.interp(
+                grid,
+                [0.0] + [h["frames"] for h in r["history"]],
+                [0.0]
+                + [0.0 if h.get("success_rate") != h.get("success_rate") else h["success_rate"] for h in r["history"]],
+                right=np.nan,  # past a run's last update it has no point
+            )
+            for r in runs
+        ]
+    )
+    shown = ~np.isnan(curves).all(0)
+    mean, lo, hi = (f(curves[:, shown], axis=0) for f in (np.nanmean, np.nanmin, np.nanmax))
+    return grid[shown], mean, lo, hi
+
+
 def summarise(out: Path, task: str, methods, seeds) -> dict:
     import matplotlib
 
@@ -245,25 +267,10 @@ def summarise(out: Path, task: str, methods, seeds) -> dict:
             )
         if m == "bc":
             continue
-        top = max(r["frames"] for r in runs)
-        grid = np.linspace(0, top, 101)
-        curves = np.array(
-            [
-                np.interp(
-                    grid,
-                    [0.0] + [h["frames"] for h in r["history"]],
-                    [0.0]
-                    + [
-                        0.0 if h.get("success_rate") != h.get("success_rate") else h["success_rate"]
-                        for h in r["history"]
-                    ],
-                )
-                for r in runs
-            ]
-        )
-        (line,) = ax.plot(grid, curves.mean(0), label=f"{m} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
+        grid, mean, lo, hi = success_band(runs)
+        (line,) = ax.plot(grid, mean, label=f"{m} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
         plotted += 1
-        ax.fill_between(grid, curves.min(0), curves.max(0), alpha=0.2, color=line.get_color())
+        ax.fill_between(grid, lo, hi, alpha=0.2, color=line.get_color())
     ax.set_xlabel("learner frames")
     ax.set_ylabel("success (last 100 live episodes)")
     ax.set_title(task)

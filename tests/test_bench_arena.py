@@ -60,3 +60,12 @@ def test_frames_to_a_level_needs_a_full_window(bench):
     assert bench.frames_to(history, 0.5) == 30 and bench.frames_to(history, 0.3) == 20
     assert bench.frames_to(history, 0.7) is None
     assert bench.frames_to([{"frames": 5, "success_rate": 0.9}], 0.5) == 5  # a history without counts
+
+
+def test_the_success_band_counts_only_the_seeds_that_reached_each_point(bench):
+    long = {"frames": 200, "history": [{"frames": 100, "success_rate": 0.2}, {"frames": 200, "success_rate": 0.6}]}
+    short = {"frames": 100, "history": [{"frames": 100, "success_rate": 0.8}]}
+    grid, mean, lo, hi = bench.success_band([long, short], points=3)
+    assert list(grid) == [0.0, 100.0, 200.0]
+    assert mean == pytest.approx([0.0, 0.5, 0.6])  # at 200 only the longer run: not (0.6 + 0.8) / 2
+    assert lo == pytest.approx([0.0, 0.2, 0.6]) and hi == pytest.approx([0.0, 0.8, 0.6])
