@@ -86,7 +86,7 @@ class ModelConfig:
     cnn_features: int = 512
     """features out of the Nature CNN (CNN+GRU model)"""
     cnn_precision: str = "float32"
-    """float32 | bfloat16: the Nature CNN's arithmetic (bfloat16: autocast, for CPUs with AMX); the GRU stays float32"""
+    """float32 | bfloat16: the Nature CNN's arithmetic (bfloat16: autocast, for AMX or AVX512-BF16); GRU in float32"""
     log_std_init: float = 0.0
     """initial log standard deviation of a continuous policy"""
     frame_stack: int = 1
