@@ -117,6 +117,7 @@ def test_stack_survives_a_killed_learner_and_replay_node_at_random_points(node_p
     rng = random.Random()
     seed = rng.randrange(10**6)
     rng.seed(seed)
+    print(f"random seed {seed}")  # shown with a failure at any step, not only at the final asserts
     run_dir = tmp_path / "run"
     launch = _launch(
         node_procs,
