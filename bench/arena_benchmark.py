@@ -232,6 +232,17 @@ def success_band(runs: list[dict], points: int = 101):
     return grid[shown], mean, lo, hi
 
 
+def band_label(method: str, frames: list[int]) -> str:
+    """The legend entry of a band: how many seeds, and how many of them go past the shortest run
+    (the band's right part counts only those, :func:`success_band`); runs within 5 % of it, which
+    stop at the first update past the same budget, count as equal."""
+    label = f"{method} ({len(frames)} seed{'s' if len(frames) > 1 else ''}"
+    past = sum(f > 1.05 * min(frames) for f in frames)
+    if past:
+        label += f"; {past} past {min(frames) / 1e6:.2g} M"
+    return label + ")"
+
+
 def summarise(out: Path, task: str, methods, seeds) -> dict:
     import matplotlib
 
@@ -268,7 +279,7 @@ def summarise(out: Path, task: str, methods, seeds) -> dict:
         if m == "bc":
             continue
         grid, mean, lo, hi = success_band(runs)
-        (line,) = ax.plot(grid, mean, label=f"{m} ({len(runs)} seed{'s' if len(runs) > 1 else ''})")
+        (line,) = ax.plot(grid, mean, label=band_label(m, [r["frames"] for r in runs]))
         plotted += 1
         ax.fill_between(grid, lo, hi, alpha=0.2, color=line.get_color())
     ax.set_xlabel("learner frames")

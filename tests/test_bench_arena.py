@@ -69,3 +69,9 @@ def test_the_success_band_counts_only_the_seeds_that_reached_each_point(bench):
     assert list(grid) == [0.0, 100.0, 200.0]
     assert mean == pytest.approx([0.0, 0.5, 0.6])  # at 200 only the longer run: not (0.6 + 0.8) / 2
     assert lo == pytest.approx([0.0, 0.2, 0.6]) and hi == pytest.approx([0.0, 0.8, 0.6])
+
+
+def test_the_band_label_says_how_many_seeds_go_past_the_shortest(bench):
+    assert bench.band_label("ppod", [1_000_000]) == "ppod (1 seed)"
+    assert bench.band_label("ppod", [1_001_472, 1_000_448]) == "ppod (2 seeds)"  # the same budget
+    assert bench.band_label("ppod", [2_500_000, 1_000_000, 2_500_000]) == "ppod (3 seeds; 2 past 1 M)"
