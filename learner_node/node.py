@@ -11,6 +11,7 @@ code 0.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 
@@ -24,6 +25,7 @@ from ppod_ros.core.sessions.learner_batch import BatchSession
 from ppod_ros.core.sessions.learner_run import LearnerRun
 from ppod_ros.experiment import build
 from ppod_ros.ros import codecs as rc
+from ppod_ros.ros.environment import TRANSPORT_VAR
 from ppod_ros.ros.params import declare_config
 from ppod_ros.ros.runtime import LogOnce, diagnostic_array, shutdown_logger, spin_node
 from ppod_ros.ros.topics import qos, training_publisher, training_subscription
@@ -54,13 +56,15 @@ class LearnerNode(Node):
         )
         p = cfg.ros.slot_prefix
         self.action_pub = {k: training_publisher(self, Float64MultiArray, p, k, "action") for k in range(self.n)}
+        self.step_subs = []  # per slot: its observation and step-record subscriptions
         for k in range(self.n):
-            training_subscription(
+            obs = training_subscription(
                 self, self.codec.msg_type, p, k, self.codec.kind, lambda m, k=k: self._offer(k, self.inputs.obs(k, m))
             )
-            training_subscription(
+            rec = training_subscription(
                 self, Float64MultiArray, p, k, "step", lambda m, k=k: self._offer(k, self.inputs.record(k, m))
             )
+            self.step_subs.append((obs, rec))
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", qos("diagnostics"))
         self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, qos("diagnostics"))
         if cfg.ros.diagnostics_period > 0:
@@ -106,6 +110,24 @@ class LearnerNode(Node):
                 f"(is their sim_node running, with the same slot_prefix and ROS_DOMAIN_ID?); they are "
                 f"left out {self.cfg.ros.unheard_timeout:g} s after the start (ros.unheard_timeout)"
             )
+        silent = self.session.silent_news(now, self.cfg.ros.unheard_timeout)
+        if silent is not None:
+            self.get_logger().warning(f"no step from any slot for {silent:.0f} s; {self._matched()}")
+
+    def _matched(self) -> str:
+        """Which of the slots' endpoints DDS has matched: tells a source that is down from a
+        transport that delivers nothing."""
+        heard = sum(obs.get_publisher_count() > 0 and rec.get_publisher_count() > 0 for obs, rec in self.step_subs)
+        answered = sum(pub.get_subscription_count() > 0 for pub in self.action_pub.values())
+        text = f"{heard}/{self.n} slots have a step publisher, {answered}/{self.n} an action subscriber"
+        if heard == 0:
+            return text + " (is a sim_node running, with the same slot_prefix and ROS_DOMAIN_ID?)"
+        if "replay_node" not in {name for name, _ in self.get_node_names_and_namespaces()}:
+            return text + "; no replay_node in the graph, and it starts the episodes (is it running?)"
+        return text + (
+            ": matched, yet no step arrives (a transport fault? docs/ros.md, Troubleshooting; "
+            f"{TRANSPORT_VAR}={os.environ.get(TRANSPORT_VAR, '')!r})"
+        )
 
     def _on_diagnostics(self, msg) -> None:
         """The replay node's status (rho, phi, |D_R|, |D_V|, success rate), for the run logger."""

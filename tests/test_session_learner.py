@@ -424,3 +424,26 @@ def test_a_slot_never_heard_is_left_out_after_unheard_timeout():
         forever.offer(0, obs_step(env, 1, t), float(t))
         forever.flush(t + 0.01)
     assert forever.tick(1e9) == [] and learner.updates == 0 and forever.unheard(1e9) == [1]
+
+
+def test_a_learner_that_hears_nothing_at_all_reports_the_silence_once():
+    """No step from any slot, nothing held (a learner whose sources cannot reach it): reported once
+    per silence after ``after`` s; time with a step held (the update) is not silence."""
+    s, learner, _ = session(2)
+    assert s.silent_news(59.0, 60.0) is None
+    assert s.silent_news(60.5, 60.0) == pytest.approx(60.5)  # from the start: nothing ever heard
+    assert s.silent_news(200.0, 60.0) is None  # once per silence
+    s.offer(0, step(1, 0), 201.0)  # heard again: a later silence is news again
+    s.flush(201.0 + WAIT)
+    assert s.silent_news(260.0, 60.0) is None and s.silent_news(261.5, 60.0) == pytest.approx(60.5)
+    assert s.silent_news(1e9, 0.0) is None  # after <= 0: never
+    learner.hold = {0, 1}  # both slots held for the update: waiting, not silent
+    s.offer(0, step(1, 1), 300.0)
+    s.offer(1, step(2, 0), 300.0)
+    for now in (330.0, 361.0, 400.0):
+        assert s.silent_news(now, 60.0) is None
+    learner.hold, learner.release = set(), True  # the update answers them; silence counts from here
+    s.offer(0, step(1, 2), 400.5)
+    s.flush(400.5 + WAIT)
+    assert not learner.held and s.silent_news(460.0, 60.0) is None
+    assert s.silent_news(461.0, 60.0) == pytest.approx(60.5)

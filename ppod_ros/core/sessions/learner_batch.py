@@ -27,6 +27,11 @@ starting, or a loaded one): it holds the update for up to ``unheard_timeout`` se
 session's start, and is then left out like a silent one (a learner restarted while a sim machine
 is down must not wait for it forever).
 
+Silence. A learner that hears nothing at all holds nothing, so neither of the checks above sees it,
+and its sources wait for answers to steps that never arrive (a transport that lost the learner
+after a respawn, or no source running). :meth:`BatchSession.silent_news` reports such a silence
+once, for the host to log with what it knows (which endpoints are matched).
+
 Also: a step older than the slot's last one in the same episode is stale (a late re-publish) and
 dropped; a second step for a slot that already has one waiting forces the earlier one to be answered
 first, so a slot's steps reach the learner in order; a step the learner rejected does not count as
@@ -133,6 +138,8 @@ class BatchSession:
         self._outstanding: set[int] = set()  # answered slots whose next step comes right away
         self._done_slots: set[int] = set()  # handed a step that ends its episode, not answered yet
         self._flush_deadline: float | None = None  # when the armed flush timer fires; None: not armed
+        self._quiet_since = now  # last step offered (or last check with a step held): silent_news
+        self._silence_reported = False
 
     # -- input ------------------------------------------------------------------------------------
     def offer(self, slot: int, step: StepMsg, now: float) -> None:
@@ -140,6 +147,8 @@ class BatchSession:
         if not 0 <= slot < self.num_slots:
             raise ValueError(f"slot {slot} outside 0..{self.num_slots - 1}")
         self._heard[slot] = now
+        self._quiet_since = now
+        self._silence_reported = False
         last = self._last_in[slot]
         if last == step.key:  # a re-published step: answer it again (if answered yet)
             self.duplicates += 1
@@ -204,6 +213,22 @@ class BatchSession:
         news = unheard if unheard and unheard != self._unheard_reported else []
         self._unheard_reported = unheard
         return news
+
+    def silent_news(self, now: float, after: float) -> float | None:
+        """The seconds for which no step has come from any slot, once per silence, when they first
+        reach ``after`` (``None`` otherwise; ``after <= 0``: never). Time in which the learner holds
+        a step does not count (the update, or the slots :meth:`tick` leaves out, keep the sources
+        waiting then), so a host calling this every second or so times only true silence."""
+        if after <= 0:
+            return None
+        if self.learner.held:
+            self._quiet_since = now
+            return None
+        silent = now - self._quiet_since
+        if silent < after or self._silence_reported:
+            return None
+        self._silence_reported = True
+        return silent
 
     @property
     def flush_deadline(self) -> float | None:
