@@ -11,7 +11,6 @@ code 0.
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 
@@ -25,7 +24,6 @@ from ppod_ros.core.sessions.learner_batch import BatchSession
 from ppod_ros.core.sessions.learner_run import LearnerRun
 from ppod_ros.experiment import build
 from ppod_ros.ros import codecs as rc
-from ppod_ros.ros.environment import TRANSPORT_VAR
 from ppod_ros.ros.params import declare_config
 from ppod_ros.ros.runtime import LogOnce, diagnostic_array, shutdown_logger, spin_node
 from ppod_ros.ros.topics import qos, training_publisher, training_subscription
@@ -125,8 +123,8 @@ class LearnerNode(Node):
         if "replay_node" not in {name for name, _ in self.get_node_names_and_namespaces()}:
             return text + "; no replay_node in the graph, and it starts the episodes (is it running?)"
         return text + (
-            ": matched, yet no step arrives (a transport fault? docs/ros.md, Troubleshooting; "
-            f"{TRANSPORT_VAR}={os.environ.get(TRANSPORT_VAR, '')!r})"
+            ": matched, yet no step arrives (the transport lost this node: restart the sim and replay "
+            "nodes; docs/ros.md, Troubleshooting)"
         )
 
     def _on_diagnostics(self, msg) -> None:
