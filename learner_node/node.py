@@ -67,8 +67,8 @@ class LearnerNode(Node):
         self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, qos("diagnostics"))
         if cfg.ros.diagnostics_period > 0:
             self.create_timer(cfg.ros.diagnostics_period, self._publish_diagnostics)
-        if cfg.ros.update_timeout > 0:  # a lost source must not hold the update (BatchSession.tick)
-            self.create_timer(min(1.0, cfg.ros.update_timeout / 4), self._tick)
+        if cfg.ros.update_timeout > 0 or cfg.ros.unheard_timeout > 0:  # lost sources, silence (BatchSession.tick)
+            self.create_timer(min(1.0, (cfg.ros.update_timeout or 4.0) / 4), self._tick)
         self._flush = self.create_timer(max(cfg.ros.batch_wait, 1e-4), lambda: self.session.flush(time.monotonic()))
         self._flush.cancel()
         self.exit_code = 0

@@ -194,7 +194,7 @@ class RosConfig:
     update_timeout: float = 10.0
     """learner_node: update without slots silent this long after being heard (s; a lost sim machine); 0: wait"""
     unheard_timeout: float = 60.0
-    """learner_node: a slot never heard holds the update this long from the start (s; a late sim); 0: for ever"""
+    """learner_node: a slot never heard holds the update this long (s; 0: for ever); no step at all this long: warned"""
     resume: bool = False
     """replay_node, learner_node: continue from run_dir (the launcher sets it when it respawns them)"""
     train: bool = True
