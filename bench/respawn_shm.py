@@ -1,5 +1,5 @@
-"""Does a node killed -9 and respawned hear its peers again? With and without holding the dead
-process's shared-memory port (``ppod_ros.ros.environment.hold_dead_shm_ports``).
+"""Does a node killed -9 and restarted hear its peers again? Fast DDS's shared memory, as it is and
+with the dead process's port held (an experiment, not in the project's nodes).
 
 Two processes stand in for the sim and the learner: a *source* publishes one step per slot on
 ``--slots`` topics and the next as soon as the *sink* answers it (lockstep, as the sim does; a step
@@ -9,9 +9,11 @@ again ``--respawn-delay`` s later, as ``ppod launch --respawn`` does. A round co
 the new sink hears no step within ``--deaf-after`` s; the source is then restarted (it would stay
 deaf to every later sink on that port), so the rounds are independent.
 
-Modes: ``reuse`` (the new sink lets Fast DDS take the lowest free port, the dead one's) and
-``hold`` (sink and source call ``hold_dead_shm_ports`` before ``rclpy.init``, as every node does). Both run
-with the project's LOCALHOST discovery, where rmw_fastrtps always adds shared memory. Run it alone.
+Modes: ``reuse`` (Fast DDS as it is: the new sink takes the lowest free port, the dead one's) and
+``hold`` (before ``rclpy.init`` source and sink flock the lock file of every abandoned unicast
+port of the domain, so that Fast DDS moves on to the next port: :func:`hold_dead_ports`). Both run
+with the project's LOCALHOST discovery, where rmw_fastrtps always adds shared memory
+(docs/ros.md, Troubleshooting). Run it alone on the machine.
 
     .venv/bin/python bench/respawn_shm.py                # -> bench/results/respawn_shm.json
 """
@@ -33,9 +35,37 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ppod_ros.ros.environment import cleanup_shm, hold_dead_shm_ports, ros_environment, shm_files  # noqa: E402
+from ppod_ros.ros.environment import SHM_DIR, cleanup_shm, effective_domain_id, ros_environment, shm_files  # noqa: E402
 
 HEARD = "SINK-HEARD-A-STEP"
+PORT_BASE, DOMAIN_GAIN = 7400, 250  # RTPS port numbers: a domain's are PORT_BASE + DOMAIN_GAIN * id + 0..249
+_held: list[int] = []  # the open, locked descriptors (for the life of the process)
+
+
+def hold_dead_ports() -> list[int]:
+    """flock the lock file of every unicast shared-memory port of this domain that no process holds
+    (``fastrtps_port<N>_el``), for the life of the process; returns the ports held. Fast DDS takes a
+    port only if it can lock that file itself, which a second open file cannot."""
+    import fcntl
+
+    low = PORT_BASE + DOMAIN_GAIN * effective_domain_id()
+    ports = []
+    for path in sorted(SHM_DIR.glob("fastrtps_port*_el")):
+        digits = path.name.removeprefix("fastrtps_port").removesuffix("_el")
+        if not digits.isdigit() or not low <= int(digits) < low + DOMAIN_GAIN:
+            continue
+        try:
+            fd = os.open(path, os.O_RDONLY)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:  # its owner is alive
+            os.close(fd)
+            continue
+        _held.append(fd)
+        ports.append(int(digits))
+    return ports
 
 
 def _mapped_ports() -> list[str]:
@@ -45,7 +75,7 @@ def _mapped_ports() -> list[str]:
 
 def _role(role: str, slots: int, size: int, hold: bool) -> None:
     if hold:
-        hold_dead_shm_ports()
+        hold_dead_ports()
     import rclpy
     from rclpy.node import Node
     from std_msgs.msg import Float64MultiArray

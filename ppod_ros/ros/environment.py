@@ -6,21 +6,12 @@ DDS discovery must stay on this machine (DESIGN.md §7): unless the user has set
 the default range, which sends multicast out of the network interface).
 
 * :func:`apply_ros_defaults` is called by every node entry point and tool before ``rclpy.init``
-  (rcl reads the variables at init, from the process environment, and Fast DDS picks its ports).
+  (rcl reads the variables at init, from the process environment).
 * :func:`ros_environment` builds the environment for child processes (the launcher, tests): the
   full parent environment (the ROS wheels re-exec Python with ``LD_LIBRARY_PATH``; children
   without it fail with ``ImportError: librcl_action.so``) plus the defaults.
 * :func:`cleanup_shm` removes the ``/dev/shm/fastrtps_*`` files that killed processes leave
   behind, and only those no live process still holds.
-* :func:`hold_dead_shm_ports` keeps a process started after a kill -9 off the dead process's
-  shared-memory port (:func:`apply_ros_defaults` calls it). With LOCALHOST discovery rmw_fastrtps
-  always adds Fast DDS's shared-memory transport, and Fast DDS 2.14's watchdog misses a reader
-  killed between two buffers (neither waiting for one nor processing one): the writers that
-  outlive it keep its port open and push into it. The process that starts next takes the lowest
-  free port number, the dead one's, finds the port abandoned and replaces it with a new one under
-  the same name, where none of those writers ever writes: it hears nothing from them until they
-  restart. Holding the abandoned port's lock first makes Fast DDS in this process take the next
-  port, which every writer opens afresh (docs/ros.md, Troubleshooting; ``bench/respawn_shm.py``).
 
 Domain id: the user's ``ROS_DOMAIN_ID`` if set, else :data:`DEFAULT_DOMAIN_ID` (0, the ROS default,
 so standard ROS tools on this machine see the stack without configuration).
@@ -36,7 +27,6 @@ widens discovery only when asked, in one of two ways ROS 2 and Fast DDS support:
 
 from __future__ import annotations
 
-import fcntl
 import os
 from pathlib import Path
 
@@ -53,8 +43,6 @@ MAX_DOMAIN_ID = 232  # rmw_fastrtps: domain ids 0..232 map to valid UDP ports
 
 SHM_DIR = Path("/dev/shm")
 SHM_PATTERNS = ("fastrtps_*", "sem.fastrtps_*")
-PORT_BASE, DOMAIN_GAIN = 7400, 250  # RTPS port numbers: a domain's ports are PORT_BASE + DOMAIN_GAIN * id + 0..249
-_held_ports: dict[int, int] = {}  # port -> the open, locked fd of its lock file (for the life of the process)
 
 
 def _check_domain_id(domain_id) -> int:
@@ -85,14 +73,12 @@ def apply_ros_defaults(domain_id: int | None = None) -> None:
     """Set the project's defaults in this process's environment (before ``rclpy.init``).
 
     The discovery range is only set where the user has not set it; ``domain_id`` (an explicit
-    command-line choice) overrides ``ROS_DOMAIN_ID``. The domain's abandoned shared-memory ports
-    are then held (:func:`hold_dead_shm_ports`).
+    command-line choice) overrides ``ROS_DOMAIN_ID``.
     """
     if not os.environ.get(DISCOVERY_VAR):
         os.environ[DISCOVERY_VAR] = DISCOVERY_DEFAULT
     if domain_id is not None:
         os.environ[DOMAIN_VAR] = str(_check_domain_id(domain_id))
-    hold_dead_shm_ports()  # a process started after a kill -9 must not take the dead one's port
 
 
 def effective_domain_id(env: dict | None = None) -> int:
@@ -155,38 +141,6 @@ def cleanup_shm(before: set[str] | None = None) -> list[str]:
         except OSError:
             pass
     return removed
-
-
-def hold_dead_shm_ports(domain_id: int | None = None) -> list[int]:
-    """Lock the lock file of every shared-memory unicast port of the domain whose owner has died
-    (a ``fastrtps_port<N>_el`` file no process holds locked), for the life of this process; returns
-    the ports newly held.
-
-    Fast DDS takes a port only if it can lock that file itself (``flock``, which a second open
-    file in the same process cannot take either), so once this process holds it, its participant
-    moves on to the next free port. Call before ``rclpy.init``. A port whose owner is alive is
-    locked by it, and left alone; so are other domains' ports and files this process cannot read.
-    The descriptors are not inherited by child processes (Python's default).
-    """
-    domain = effective_domain_id() if domain_id is None else _check_domain_id(domain_id)
-    low = PORT_BASE + DOMAIN_GAIN * domain
-    held = []
-    for path in sorted(SHM_DIR.glob("fastrtps_port*_el")):
-        digits = path.name.removeprefix("fastrtps_port").removesuffix("_el")
-        if not digits.isdigit() or not low <= int(digits) < low + DOMAIN_GAIN or int(digits) in _held_ports:
-            continue
-        try:
-            fd = os.open(path, os.O_RDONLY)
-        except OSError:
-            continue
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:  # its owner is alive (or it is just starting): not ours to take
-            os.close(fd)
-            continue
-        _held_ports[int(digits)] = fd
-        held.append(int(digits))
-    return held
 
 
 def discovery_environment(env: dict, mode: str, peers: list[str] | None = None, server: str | None = None) -> dict:
