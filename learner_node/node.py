@@ -20,7 +20,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
 from ppod_ros.core.protocol import ActionMsg
-from ppod_ros.core.sessions.learner_batch import BatchSession
+from ppod_ros.core.sessions.learner_batch import BatchSession, silence_diagnosis
 from ppod_ros.core.sessions.learner_run import LearnerRun
 from ppod_ros.experiment import build
 from ppod_ros.ros import codecs as rc
@@ -113,19 +113,11 @@ class LearnerNode(Node):
             self.get_logger().warning(f"no step from any slot for {silent:.0f} s; {self._matched()}")
 
     def _matched(self) -> str:
-        """Which of the slots' endpoints DDS has matched: tells a source that is down from a
-        transport that delivers nothing."""
+        """Which of the slots' endpoints DDS has matched (:func:`silence_diagnosis` words it)."""
         heard = sum(obs.get_publisher_count() > 0 and rec.get_publisher_count() > 0 for obs, rec in self.step_subs)
         answered = sum(pub.get_subscription_count() > 0 for pub in self.action_pub.values())
-        text = f"{heard}/{self.n} slots have a step publisher, {answered}/{self.n} an action subscriber"
-        if heard == 0:
-            return text + " (is a sim_node running, with the same slot_prefix and ROS_DOMAIN_ID?)"
-        if "replay_node" not in {name for name, _ in self.get_node_names_and_namespaces()}:
-            return text + "; no replay_node in the graph, and it starts the episodes (is it running?)"
-        return text + (
-            ": matched, yet no step arrives (the transport lost this node: restart the sim and replay "
-            "nodes; docs/ros.md, Troubleshooting)"
-        )
+        replay = "replay_node" in {name for name, _ in self.get_node_names_and_namespaces()}
+        return silence_diagnosis(heard, answered, self.n, replay)
 
     def _on_diagnostics(self, msg) -> None:
         """The replay node's status (rho, phi, |D_R|, |D_V|, success rate), for the run logger."""

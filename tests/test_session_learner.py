@@ -11,7 +11,7 @@ import ppod_ros.envs  # noqa: F401
 from ppod_ros.algo.learner import Learner
 from ppod_ros.core.config import ModelConfig, PPOConfig
 from ppod_ros.core.protocol import ActionMsg, StepMsg
-from ppod_ros.core.sessions.learner_batch import BatchSession
+from ppod_ros.core.sessions.learner_batch import BatchSession, silence_diagnosis
 
 WAIT = 0.01
 
@@ -447,3 +447,10 @@ def test_a_learner_that_hears_nothing_at_all_reports_the_silence_once():
     s.flush(400.5 + WAIT)
     assert not learner.held and s.silent_news(460.0, 60.0) is None
     assert s.silent_news(461.0, 60.0) == pytest.approx(60.5)
+
+
+def test_the_silence_diagnosis_names_what_is_missing():
+    assert "is a sim_node running" in silence_diagnosis(0, 0, 8, replay_running=True)
+    assert "no replay_node in the graph" in silence_diagnosis(8, 8, 8, replay_running=False)
+    both = silence_diagnosis(8, 8, 8, replay_running=True)
+    assert both.startswith("8/8 slots have a step publisher, 8/8 an action subscriber") and "transport" in both

@@ -101,6 +101,22 @@ class BatchPort(Protocol):
         ...
 
 
+def silence_diagnosis(heard: int, answered: int, num_slots: int, replay_running: bool) -> str:
+    """What a host adds to the :meth:`BatchSession.silent_news` warning: ``heard`` slots have a
+    matched step publisher, ``answered`` a matched action subscriber, and whether a replay node is
+    in the graph (it starts the episodes). Tells a source that is down from a transport that
+    delivers nothing."""
+    text = f"{heard}/{num_slots} slots have a step publisher, {answered}/{num_slots} an action subscriber"
+    if heard == 0:
+        return text + " (is a sim_node running, with the same slot_prefix and ROS_DOMAIN_ID?)"
+    if not replay_running:
+        return text + "; no replay_node in the graph, and it starts the episodes (is it running?)"
+    return text + (
+        ": matched, yet no step arrives (the transport lost this node: restart the sim and replay "
+        "nodes; docs/ros.md, Troubleshooting)"
+    )
+
+
 class BatchSession:
     """Collects paired steps per slot, answers them in batches through ``learner``, publishes via ``out``."""
 
