@@ -11,8 +11,9 @@ Frames are the transitions the learner trains on, replayed ones included (all me
 budget of learner steps); the live frames are recorded too. Success is the rate over the last 100
 live episodes. Each run writes ``OUT/<method>_s<seed>.json`` as soon as it ends and existing runs are
 skipped, so an interrupted benchmark resumes. At the end it writes ``OUT/summary.json`` and
-``OUT/success.png`` (mean, min and max over seeds, the paper's figure style) and prints
-frames-to-0.85-success per method.
+``OUT/success.png`` (mean, min and max over seeds, the paper's figure style) over every run saved in
+``OUT``, this invocation's and earlier ones (``--seeds 2`` alone keeps seeds 0 and 1 in the
+summary), and prints frames-to-0.85-success per method.
 
 The paper tuned rho for PPO+D and for PPO+BC separately. ``--rho 0.1 0.3 0.5`` sweeps it: every
 run of a method with a replay ratio (``ppod``, ``ppo_bc``, ``ppo_bc_nobuf``) is made once per
@@ -40,6 +41,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -65,6 +67,22 @@ SWEPT = ("ppod", "ppo_bc", "ppo_bc_nobuf")  # the methods with a replay ratio
 def run_key(method: str, seed: int, rho: float | None) -> str:
     """The file stem of one run: ``ppod_s0``, or ``ppod_rho0.3_s0`` in a sweep."""
     return f"{method}_s{seed}" if rho is None else f"{method}_rho{rho:g}_s{seed}"
+
+
+# a run's file stem, read back: the longest method name first (ppo_bc_nobuf before ppo_bc before ppo)
+_RUN_STEM = re.compile(
+    r"^(?P<method>"
+    + "|".join(sorted(METHODS, key=len, reverse=True))
+    + r")(?:_rho(?P<rho>[0-9.e+-]+))?_s(?P<seed>\d+)$"
+)
+
+
+def saved_runs(out: Path) -> tuple[list[str], list[int]]:
+    """The methods (in ``METHODS`` order) and seeds of every run saved in ``out``, so that a summary
+    covers them all and not only the ones an invocation names (``--seeds 1`` alone keeps seed 0's)."""
+    found = [m for p in out.glob("*_s*.json") if (m := _RUN_STEM.match(p.stem))]
+    methods = {m["method"] for m in found}
+    return [m for m in METHODS if m in methods], sorted({int(m["seed"]) for m in found})
 
 
 def run_one(
@@ -257,7 +275,7 @@ def summarise(
     return summary
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", default="config/sparse_lunar_lander.yaml")
     ap.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
@@ -275,7 +293,7 @@ def main() -> None:
     ap.add_argument(
         "--evaluate", type=int, default=0, metavar="N", help="also run each final policy on N unseen seeds, at its mode"
     )
-    args = ap.parse_args()
+    args = ap.parse_args(argv)
     if args.rho and args.best_rho_from:
         ap.error("--rho and --best-rho-from: one or the other")
     rhos = sorted({float(f"{r:g}") for r in args.rho}) if args.rho else None  # 0.3 and 0.30 are one run
@@ -284,6 +302,8 @@ def main() -> None:
         try:
             sweep = json.loads(args.best_rho_from.read_text())
             chosen = {m: float(sweep["methods"][m]["best_rho"]) for m in args.methods if m in SWEPT}
+            # the sweep's other methods too: their saved runs here are keyed by their best rho
+            chosen |= {m: float(e["best_rho"]) for m, e in sweep["methods"].items() if m in SWEPT and "best_rho" in e}
         except (OSError, ValueError, KeyError, TypeError) as exc:
             ap.error(
                 f"--best-rho-from {args.best_rho_from}: no best_rho for "
@@ -329,7 +349,11 @@ def main() -> None:
     if args.evaluate > 0:
         done = [run_key(*r) for r in runs if r[0] != "bc" and (out / f"{run_key(*r)}.json").exists()]
         evaluate_runs(out, done, args.evaluate, [args.best_rho_from.parent / "runs"] if args.best_rho_from else [])
-    summary = summarise(out, args.methods, args.seeds, args.frames, args.level, rhos, chosen)
+    # every run in the folder, not only this invocation's: a later --seeds 1 keeps seed 0 in the summary
+    saved_methods, saved_seeds = saved_runs(out)
+    methods = [m for m in METHODS if m in args.methods or m in saved_methods]
+    seeds = sorted(set(args.seeds) | set(saved_seeds))
+    summary = summarise(out, methods, seeds, args.frames, args.level, rhos, chosen)
     if args.best_rho_from:
         summary["best_rho_from"] = str(args.best_rho_from)
         (out / "summary.json").write_text(json.dumps(summary, indent=1))

@@ -60,3 +60,21 @@ def test_the_summary_has_the_evaluation_at_the_mode_where_a_run_has_one(bench, t
     assert entry["eval_episodes"] == [10]
     (tmp_path / "eval" / "ppod_s1.json").unlink()
     assert "eval_success" not in bench.summarise(tmp_path, ["ppod"], [0, 1], 1000, 0.85)["methods"]["ppod"]
+
+
+def test_a_later_invocation_summarises_every_saved_run_not_only_its_own(bench, tmp_path):
+    def save(key, method, seed, rate):
+        run = {"method": method, "seed": seed, "rho": 0.1, "wall_s": 1.0, "final_success": rate, "final_return": rate}
+        run["curve"] = run["return_curve"] = [[1000, rate]]
+        (tmp_path / f"{key}.json").write_text(json.dumps(run))
+
+    save("ppod_s0", "ppod", 0, 0.5)
+    save("ppod_s1", "ppod", 1, 0.7)
+    save("ppo_s0", "ppo", 0, 0.0)
+    save("ppo_bc_nobuf_rho0.3_s2", "ppo_bc_nobuf", 2, 0.2)
+    (tmp_path / "ppod_s0.log.json").write_text("{}")  # not a run's stem
+    assert bench.saved_runs(tmp_path) == (["ppod", "ppo", "ppo_bc_nobuf"], [0, 1, 2])
+    bench.main(["--methods", "ppod", "--seeds", "1", "--frames", "1000", "--summarise-only", "--out", str(tmp_path)])
+    methods = json.loads((tmp_path / "summary.json").read_text())["methods"]
+    assert methods["ppod"]["seeds"] == [0, 1] and methods["ppod"]["final_success"] == [0.5, 0.7]
+    assert methods["ppo"]["seeds"] == [0]  # a method this invocation did not name stays in the summary
