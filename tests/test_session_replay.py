@@ -673,3 +673,29 @@ def test_the_live_record_survives_a_restart_through_the_saved_store(tmp_path):
     fresh = ReplaySession(1, restored, FakePort(), now=0.0, save_every_episodes=3, min_save_interval=0.0, **opts)
     assert not fresh.save_policy.episodes_due(restored.live_episodes + 2, 10.0)
     assert fresh.save_policy.episodes_due(restored.live_episodes + 3, 10.0)
+
+
+def test_the_episode_counts_by_source_survive_a_restart_through_the_saved_store(tmp_path):
+    """``episodes_live`` and each slot's ``slot<k>/live`` (``ppod view`` plots them) go on after a
+    restart: they are the scheduler's counts, which persist saves, not a second tally that restarts at 0."""
+    from ppod_ros.algo.replay.persistence import load_store
+
+    sess, coord, store, port = make(save_every_episodes=3, min_save_interval=0.0)
+    sess.learner_present()
+    sess.tick(1.0)
+    for k in range(3):
+        uid = UID + k
+        sess.on_reset_answer(0, True, str(uid), 2.0 + k)
+        sess.on_step(0, step(0, uid=uid), 2.0 + k)
+        sess.on_action(0, act(0, uid=uid), 2.0 + k)
+        sess.on_step(0, step(1, uid=uid, done=True), 2.0 + k)
+        sess.on_action(0, act(1, uid=uid), 2.0 + k)
+    before = coord.diagnostics()
+    assert before["episodes_live"] >= 3 and before["slot0/live"] == before["episodes_live"]
+    coord.persist()
+    store.save(tmp_path)
+    restored = SpyCoordinator(load_store(tmp_path), 1, seed=0, record=True, window=100)
+    restored.restore()
+    after = restored.diagnostics()
+    for key in ("episodes_live", "episodes_dr", "episodes_dv", "slot0/live", "slot0/dr", "slot0/dv"):
+        assert after[key] == before[key], key

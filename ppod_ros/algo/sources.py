@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections import Counter, deque
+from collections import deque
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
@@ -197,7 +197,6 @@ class Coordinator:
         self.live_episodes = 0
         self.live_frames = 0
         self.replayed_frames = 0
-        self.source_counts: list[Counter[str]] = [Counter() for _ in range(num_slots)]
         self.lost_episodes = 0
         self.add_successes = add_successes  # False: D_R holds the demonstrations only (PPO+BC without reward buffer)
         # Called with every success that joined D_R (the replay node saves the store durably there).
@@ -214,7 +213,6 @@ class Coordinator:
         self.current[slot] = d
         self.recorders[slot] = EpisodeRecorder()
         self.replay_values[slot] = {}
-        self.source_counts[slot][kind] += 1
         return d
 
     # -- stream ----------------------------------------------------------------------------
@@ -324,6 +322,12 @@ class Coordinator:
             self.load_live_state(self.store.extra["live"])
 
     # -- reporting -------------------------------------------------------------------------
+    @property
+    def source_counts(self) -> list[dict[str, int]]:
+        """Each slot's episodes by source (``live``, ``dr``, ``dv``): the scheduler's own counts,
+        which :meth:`persist` saves, so that they go on after a restart instead of starting at 0."""
+        return self.scheduler.counts
+
     def success_rate(self) -> float:
         if not self.live_results:
             return float("nan")
@@ -341,9 +345,7 @@ class Coordinator:
 
     def stats(self) -> dict:
         s = dict(self.store.stats())
-        total: Counter[str] = Counter()
-        for c in self.source_counts:
-            total.update(c)
+        total = self.scheduler.totals()
         s.update(
             success_rate=self.success_rate(),
             mean_return=self.mean_return(),
