@@ -1,12 +1,14 @@
 """GAIL discriminator: separation, reward formula, and relabelling of rollout rewards."""
 
+import io
+
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 from gymnasium.spaces import Box, Discrete
 
-from ppod_ros.algo.gail import Discriminator, relabel_rewards
+from ppod_ros.algo.gail import Discriminator, GailReward, relabel_rewards
 from ppod_ros.algo.storage import RolloutStorage
 from ppod_ros.core.config import GailConfig
 
@@ -113,3 +115,32 @@ def test_relabel_rewards_replaces_storage_rewards_before_returns():
     st.rewards[:] = 1.0
     relabel_rewards(st, disc, env_reward_coef=0.5)
     np.testing.assert_allclose(st.rewards, expected + 0.5, rtol=1e-6)
+
+
+def test_a_resumed_gail_reward_keeps_the_discriminators_adam_moments():
+    rng = np.random.default_rng(2)
+    eo, ea, po, pa = _two_distributions(64, rng)
+    cfg = gail_cfg(epochs=2, batch_size=32)
+    first = GailReward(Discriminator((4,), np.float32, Discrete(3), cfg), eo, ea, cfg)
+    first.disc.fit(eo, ea, po, pa, epochs=2, batch_size=32)
+    buf = io.BytesIO()  # through the file, as a checkpoint goes (the live state dict shares tensors)
+    torch.save(first.state_dict(), buf)
+    buf.seek(0)
+    state = torch.load(buf, weights_only=True)
+    again = GailReward(Discriminator((4,), np.float32, Discrete(3), cfg), eo, ea, cfg)
+    again.load_state_dict(state)
+    moments = [first.disc.optimizer.state[p]["exp_avg_sq"] for p in first.disc.parameters()]
+    restored = [again.disc.optimizer.state[p]["exp_avg_sq"] for p in again.disc.parameters()]
+    assert len(restored) == len(moments) > 0
+    assert all(torch.equal(a, b) for a, b in zip(moments, restored, strict=True))
+    # the same next fit from both
+    torch.manual_seed(3)
+    first.disc.fit(eo, ea, po, pa, epochs=1, batch_size=32)
+    torch.manual_seed(3)
+    again.disc.fit(eo, ea, po, pa, epochs=1, batch_size=32)
+    for a, b in zip(first.disc.parameters(), again.disc.parameters(), strict=True):
+        assert torch.equal(a, b)
+    # a checkpoint from before the optimizer was kept still loads (weights only)
+    old = GailReward(Discriminator((4,), np.float32, Discrete(3), cfg), eo, ea, cfg)
+    old.load_state_dict(first.disc.state_dict())
+    assert all(torch.equal(a, b) for a, b in zip(old.disc.parameters(), first.disc.parameters(), strict=True))

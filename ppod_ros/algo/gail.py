@@ -222,7 +222,12 @@ class GailReward:
         relabel_rewards(storage, self.disc)
 
     def state_dict(self) -> dict:
-        return self.disc.state_dict()
+        """The discriminator and its Adam moments: a resumed run fits on as if it had not stopped."""
+        return {"disc": self.disc.state_dict(), "optimizer": self.disc.optimizer.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
-        self.disc.load_state_dict(state)
+        if set(state) == {"disc", "optimizer"}:
+            self.disc.load_state_dict(state["disc"])
+            self.disc.optimizer.load_state_dict(state["optimizer"])
+        else:  # a checkpoint from before the optimizer was kept: the weights only
+            self.disc.load_state_dict(state)
