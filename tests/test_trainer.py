@@ -469,3 +469,20 @@ def test_success_by_box_layout_counts_each_layout_of_the_episodes():
         "(5, 15); (15, 15)": {"episodes": 1, "successes": 1},
         "(5, 5)": {"episodes": 2, "successes": 1},
     }
+
+
+def test_a_run_that_ends_mid_rollout_resumes_from_its_last_update(tmp_path):
+    """The final checkpoint of a budget that is no multiple of a rollout does not keep the
+    unfinished rollout's rows, so it does not count their frames either: the resumed run's updates
+    come at whole rollouts, as in an uninterrupted run."""
+    n, T = 4, 32
+    base = ["ppo.num_steps=32", "ppo.num_minibatches=2", "ppo.epochs=1", f"num_envs={n}", "log.checkpoint_every=0"]
+    part = Trainer(cfg_for("test_corridor.yaml", tmp_path, *base, f"total_frames={2 * n * T + 40}"))
+    part.run()
+    assert part.learner.updates == 2 and 2 * n * T < part.learner.frames < 3 * n * T  # a third rollout begun
+    resumed = Trainer(cfg_for("test_corridor.yaml", tmp_path, *base, f"total_frames={4 * n * T}"))
+    resumed.load_checkpoint()
+    assert resumed.learner.frames == 2 * n * T
+    resumed.run()
+    assert resumed.learner.updates == 4 and resumed.learner.frames == 4 * n * T
+    assert [h["frames"] for h in resumed.logger.history] == [k * n * T for k in (1, 2, 3, 4)]

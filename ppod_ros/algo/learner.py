@@ -387,7 +387,10 @@ class Learner:
         return {
             "model": self.model.state_dict(),
             "optimizer": self.ppo.optimizer.state_dict(),
-            "frames": self.frames,
+            # the rows of an unfinished rollout are not saved (a restart collects them again), so
+            # neither are their frames: a resumed run's frame count, history and lr annealing go on
+            # from the last update
+            "frames": self.frames - int(self.storage.ptr.sum()),
             "updates": self.updates,
             "hidden": self.hidden.clone(),
             "pending": list(self.pending),
