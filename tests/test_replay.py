@@ -364,6 +364,51 @@ def test_save_is_incremental_and_cleans_up(tmp_path, monkeypatch):
     assert back.dv_ids() == st.dv_ids() and np.array_equal(back.dv_priorities(), st.dv_priorities())
 
 
+def test_a_save_that_died_before_its_index_leaves_no_wrong_bag_behind(tmp_path, monkeypatch):
+    """A save killed after its bags but before its index leaves bags the index does not know. The
+    restarted store hands out those ids again; its next save must write its own episodes under those
+    names, not take the dead save's bags for them."""
+    import ppod_ros.algo.replay.persistence as replay
+
+    d = tmp_path / "r"
+    filled_store().save(d)
+    dying = ReplayStore.load(d)
+    dying.add_episode(ep(value=0.95, tag="lost"))  # a new D_V entry, and a refresh: a new revision
+    dying.refresh_values(dying.dv_ids()[0], np.full(5, 0.97))
+
+    def killed(*_a, **_k):
+        raise KeyboardInterrupt("killed before the index")
+
+    with monkeypatch.context() as m:
+        m.setattr(replay, "atomic_write", killed)
+        with pytest.raises(KeyboardInterrupt):
+            dying.save(d)
+    restarted = ReplayStore.load(d)  # the index before the dead save: its ids and revisions
+    restarted.add_episode(ep(value=0.96, tag="kept"))
+    restarted.refresh_values(restarted.dv_ids()[0], np.full(5, 0.98))
+    assert set(restarted.dv_ids()) == set(dying.dv_ids())  # the same ids, other episodes and values
+    restarted.save(d)
+    back = ReplayStore.load(d)
+    same_episodes(back.dv_episodes(), restarted.dv_episodes())
+    assert np.array_equal(back.dv_priorities(), restarted.dv_priorities())
+
+
+def test_a_snapshots_save_counts_for_the_store_it_was_taken_from(tmp_path, monkeypatch):
+    """The replay node saves a snapshot from a thread: the store then knows those bags are written,
+    and its next save writes only what is new."""
+    import ppod_ros.algo.replay.persistence as replay
+
+    st = filled_store()
+    calls = []
+    real = replay.write_episode
+    monkeypatch.setattr(replay, "write_episode", lambda *a, **k: (calls.append(a[0].name), real(*a, **k))[1])
+    st.snapshot().save(tmp_path / "r")
+    assert len(calls) == len(st)
+    st.add_episode(ep(value=0.95, tag="new"))
+    st.save(tmp_path / "r")
+    assert len(calls) == len(st) + 1
+
+
 def test_save_to_a_new_directory_writes_everything(tmp_path):
     st = filled_store()
     st.save(tmp_path / "a")

@@ -81,6 +81,7 @@ class ReplayStore:
         self._by_id: dict[int, _Entry] = {}
         self._next_id = 1
         self._dv_probs: np.ndarray | None = None
+        self._saved_bags: dict[str, set[str]] = {}  # episodes folder -> bags saved there (persistence.py)
         self.counters = {
             k: 0
             for k in (

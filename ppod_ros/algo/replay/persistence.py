@@ -1,7 +1,8 @@
 """The replay store on disk: one MCAP bag per entry under ``episodes/`` and an ``index.json`` with
 the schedule, the RNG state, the order of both buffers and which entries are demonstrations.
 
-Incremental: a bag is written once per (entry, value revision). Atomic: bags are written to
+Incremental: a bag is written once per (entry, value revision), and a bag on disk is taken as
+written only if this store wrote or loaded it there. Atomic: bags are written to
 temporary names and renamed, the index is replaced atomically, and only then are bags no longer
 referenced deleted, so a crash at any point leaves the previous or the new state. Loading restores
 everything, so the next samples after a restart are those the saved store would have drawn.
@@ -54,12 +55,20 @@ def save_store(store: ReplayStore, directory, extra: dict | None = None, link_fr
     if extra is not None:
         store.extra = dict(extra)
     written = 0
+    # A bag is skipped only if this store wrote it here (or loaded it from here): a bag of the same
+    # name that an interrupted save left behind, before its index was written, may hold another
+    # episode (the restarted store hands out those ids again) and is written anew.
+    ours = _saved_bags(store, epdir)
+    src = Path(link_from) / EPISODE_DIR if link_from is not None else None
+    src_ours = _saved_bags(store, src) if src is not None else set()
     for e in store._dr + store._dv:
         p = epdir / e.bag_name
-        if p.exists() or (link_from is not None and _link(Path(link_from) / EPISODE_DIR / e.bag_name, p)):
+        if e.bag_name in ours and p.exists():
             continue
-        write_episode(p, e.ep, uid=_bag_uid(e), start_ns=0, fsync=True)
-        written += 1
+        if src is None or e.bag_name not in src_ours or not _link(src / e.bag_name, p):
+            write_episode(p, e.ep, uid=_bag_uid(e), start_ns=0, fsync=True, overwrite=True)
+            written += 1
+        ours.add(e.bag_name)
     index = {
         "format": INDEX_FORMAT,
         "version": INDEX_VERSION,
@@ -93,8 +102,17 @@ def save_store(store: ReplayStore, directory, extra: dict | None = None, link_fr
                 bag.unlink(missing_ok=True)
         elif bag.suffix == ".mcap" and bag.name.startswith("ep"):
             bag.unlink(missing_ok=True)
+    ours &= keep
     log.debug("replay store saved to %s (%d new bags)", d, written)
     return path
+
+
+def _saved_bags(store: ReplayStore, epdir: Path) -> set[str]:
+    """The names of the bags ``store`` has written to (or loaded from) ``epdir``, kept on the store
+    (shared with its :meth:`~ReplayStore.snapshot` copies, which save on its behalf, and pickled
+    with it, so a resumed world knows which bags on disk are its own)."""
+    known = store.__dict__.setdefault("_saved_bags", {})  # stores pickled before it existed
+    return known.setdefault(str(epdir.resolve()), set())
 
 
 def _link(src: Path, dst: Path) -> bool:
@@ -167,6 +185,7 @@ def load_store(
             )
             (store._dr if kind == "dr" else store._dv).append(e)
             store._by_id[e.id] = e
+    _saved_bags(store, d / EPISODE_DIR).update(e.bag_name for e in store._dr + store._dv)
     return store
 
 
