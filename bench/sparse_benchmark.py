@@ -309,7 +309,7 @@ def main(argv: list[str] | None = None) -> None:
                 f"--best-rho-from {args.best_rho_from}: no best_rho for "
                 f"{sorted(set(args.methods) & set(SWEPT))} ({exc!r})"
             )
-        for m in chosen:
+        for m in [m for m in chosen if m in args.methods]:
             if "warning" in sweep["methods"][m]:
                 print(f"warning: {args.best_rho_from}, {m}: {sweep['methods'][m]['warning']}", flush=True)
         if sweep.get("frames") != args.frames:
