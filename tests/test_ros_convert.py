@@ -115,6 +115,31 @@ def test_step_validation(data, kind):
     assert e.value.kind == kind, str(e.value)
 
 
+@pytest.mark.parametrize("uid", [float("nan"), float("inf"), -float("inf")])
+def test_a_step_decoder_with_a_skip_rejects_a_non_finite_uid_instead_of_raising(uid):
+    """The replay node's decoder skips its own replays by uid before decoding: a NaN or infinite uid
+    must reach the validation (a rejection) rather than raise in the subscription callback."""
+    from std_msgs.msg import Float64MultiArray
+
+    rejected, asked = [], []
+    dec = rc.StepDecoder(
+        rc.ObsCodec((4,), np.float32),
+        DISCRETE,
+        reject=lambda kind, detail: rejected.append(kind),
+        skip=lambda slot, u: asked.append(u) or False,
+    )
+    m = Float64MultiArray()
+    m.data = [uid, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    assert dec.record(0, m) is None and dec.record(0, rc.encode_f64_cdr(m.data)) is None
+    state = Float64MultiArray()
+    state.data = [uid, 1.0, 0.1, 0.2, 0.3, 0.4]
+    assert dec.obs(0, state) is None
+    assert len(rejected) == 3 and asked == []
+    m.data = [42.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    dec.record(0, m)
+    assert asked == [42]  # a finite uid is still asked about
+
+
 def test_action_round_trip_and_validation():
     a = ActionMsg(7, 2, np.array([3.0]), -0.5, 0.25)
     m = rc.encode_action(a)

@@ -514,7 +514,8 @@ class StepDecoder:
         if self.skip is None:
             return False
         key = peek_key(msg, image=image)
-        return key is not None and self.skip(slot, int(key[0]))
+        # a non-finite uid is nobody's: it goes on to decoding, which rejects it (int() would raise)
+        return key is not None and math.isfinite(key[0]) and self.skip(slot, int(key[0]))
 
     def obs(self, slot: int, msg) -> StepMsg | None:
         if self._skipped(slot, msg, self.codec.kind == "image"):
