@@ -162,10 +162,11 @@ class ReplayNode(Node):
             if self.peers.update(k, peers):
                 self.session.on_source_restarted(k, now)
 
-    def save(self, background: bool = False) -> None:
+    def save(self, background: bool = False, strict: bool = False) -> None:
+        """A failed save is logged and the node goes on (``strict``: it raises, at shutdown)."""
         self.session.mark_saved(time.monotonic())
         self.coord.persist()  # the schedule's RNG and the success window go on after a restart
-        self.saver.save(background)
+        self.saver.save(background, strict=strict)
 
     # -- reporting ------------------------------------------------------------------------------
     def stats(self) -> dict:
@@ -186,7 +187,7 @@ class ReplayNode(Node):
         self.diag_pub.publish(diagnostic_array(self, f"ppod/{self.get_name()}", text, s))
 
     def close(self) -> None:
-        self.save()
+        self.save(strict=True)
         s = self.store.stats()
         shutdown_logger(self).info(
             f"replay store saved to {self.exp.store_dir} (|D_R| {s['dr_size']}, "

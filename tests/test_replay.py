@@ -409,6 +409,26 @@ def test_a_snapshots_save_counts_for_the_store_it_was_taken_from(tmp_path, monke
     assert len(calls) == len(st) + 1
 
 
+def test_a_failed_save_is_reported_and_the_owner_goes_on_unless_strict(tmp_path):
+    """The replay node saves each success in its action callback: a full disk or a bad folder is
+    logged through ``on_error``, not raised into the executor; its last save at shutdown raises."""
+    from ppod_ros.algo.replay import BackgroundSaver
+
+    blocked = tmp_path / "a_file"
+    blocked.write_text("not a folder")
+    errors = []
+    saver = BackgroundSaver(filled_store(), blocked / "replay", on_error=errors.append)
+    saver.save()
+    assert len(errors) == 1 and "failed" in errors[0]
+    with pytest.raises(OSError):
+        saver.save(strict=True)
+    with pytest.raises(OSError):
+        BackgroundSaver(filled_store(), blocked / "replay").save()  # nobody to tell: it raises
+    good = BackgroundSaver(filled_store(), tmp_path / "ok", on_error=errors.append)
+    good.save()
+    assert len(errors) == 1 and (tmp_path / "ok" / "index.json").is_file()
+
+
 def test_save_to_a_new_directory_writes_everything(tmp_path):
     st = filled_store()
     st.save(tmp_path / "a")

@@ -207,13 +207,21 @@ class BackgroundSaver:
         self.store, self.directory, self.on_error = store, Path(directory), on_error
         self._thread: threading.Thread | None = None
 
-    def save(self, background: bool = False) -> None:
+    def save(self, background: bool = False, strict: bool = False) -> None:
+        """Save now (``background``: from a thread). A failed save is reported to ``on_error`` and
+        the owner goes on (the next save retries), unless ``strict`` or there is no ``on_error``:
+        then it raises (a node's last save at shutdown)."""
         if self._thread is not None and self._thread.is_alive():
             if background:
                 return
             self._thread.join()
         if not background:
-            self.store.save(self.directory)
+            try:
+                self.store.save(self.directory)
+            except Exception as exc:  # noqa: BLE001 - a full disk must not take the node down
+                if strict or self.on_error is None:
+                    raise
+                self.on_error(f"saving the replay store to {self.directory} failed: {exc!r}")
             return
         self._thread = threading.Thread(
             target=self._write, args=(self.store.snapshot(),), daemon=True, name="replay-store-save"
