@@ -53,6 +53,7 @@ class LearnerNode(Node):
             unheard_timeout=cfg.ros.unheard_timeout,
         )
         p = cfg.ros.slot_prefix
+        self._slots_in = f"{self.get_namespace().rstrip('/')}/{p}"  # the replay node serving these slots says so
         self.action_pub = {k: training_publisher(self, Float64MultiArray, p, k, "action") for k in range(self.n)}
         self.step_subs = []  # per slot: its observation and step-record subscriptions
         for k in range(self.n):
@@ -121,7 +122,7 @@ class LearnerNode(Node):
 
     def _on_diagnostics(self, msg) -> None:
         """The replay node's status (rho, phi, |D_R|, |D_V|, success rate), for the run logger."""
-        self.run.on_status((st.name, [(kv.key, kv.value) for kv in st.values]) for st in msg.status)
+        self.run.on_status(((st.name, [(kv.key, kv.value) for kv in st.values]) for st in msg.status), self._slots_in)
 
     # -- reporting ------------------------------------------------------------------------------
     def stats(self) -> dict:

@@ -176,6 +176,7 @@ class ReplayNode(Node):
             d.update(self.coverage.stats(time.monotonic()))
         d.update({f"dropped/{k}": v for k, v in self.reject.counts.items()})
         d["dropped/unpaired"] = self.inputs.pairer.dropped
+        d["slots_in"] = self._slots_in  # which learner these numbers are for (LearnerRun.on_status)
         return d
 
     def _publish_diagnostics(self) -> None:

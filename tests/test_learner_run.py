@@ -54,6 +54,16 @@ def test_replay_numbers_are_the_replay_nodes_numbers_only():
     assert got == {"rho": 0.25, "dr_size": 3.0}
 
 
+def test_replay_numbers_with_a_scope_are_those_of_the_replay_node_serving_these_slots():
+    """Two stacks in one domain, in namespaces /a and /b: each learner records its own replay
+    node's rho, not the other's (both nodes are named ppod/replay_node)."""
+    ours = ("ppod/replay_node", [("rho", "0.25"), ("slots_in", "/a/env")])
+    theirs = ("ppod/replay_node", [("rho", "0.4"), ("slots_in", "/b/env")])
+    assert replay_numbers([ours, theirs], scope="/a/env") == {"rho": 0.25}
+    assert replay_numbers([theirs, ours], scope="/a/env") == {"rho": 0.25}
+    assert replay_numbers([theirs, REPLAY], scope="/a/env") == {}  # no slots_in: not known to be ours
+
+
 def test_training_records_the_replay_status_and_writes_checkpoint_and_summary(tmp_path):
     run = _run(tmp_path, "algo=ppod")
     assert not run.inference_only and run.offline is None

@@ -30,13 +30,20 @@ if TYPE_CHECKING:
     from ppod_ros.experiment import Experiment, Log
 
 
-def replay_numbers(statuses: Iterable[tuple[str, Iterable[tuple[str, str]]]]) -> dict[str, float]:
+def replay_numbers(
+    statuses: Iterable[tuple[str, Iterable[tuple[str, str]]]], scope: str | None = None
+) -> dict[str, float]:
     """The numbers of the replay node's status among ``/diagnostics`` statuses, given as ``(name,
     [(key, value), ...])``: rho, phi, |D_R|, |D_V|, the success rate. Values that are not numbers
-    (D_V's priority list as JSON) and other nodes' statuses are left out."""
+    (D_V's priority list as JSON) and other nodes' statuses are left out. ``scope`` (the learner's
+    namespace and slot prefix): only the replay node that serves these slots (its ``slots_in``),
+    not another stack's in the same domain."""
     out: dict[str, float] = {}
     for name, values in statuses:
         if not (name.startswith("ppod/") and "replay" in name):
+            continue
+        values = list(values)
+        if scope is not None and dict(values).get("slots_in") != scope:
             continue
         for key, value in values:
             try:
@@ -108,10 +115,10 @@ class LearnerRun:
         learner.drop_in_flight()  # episodes restart: steps of the previous process are dropped
         self.log(f"resumed from {self.exp.checkpoint_path} at {learner.frames} frames")
 
-    def on_status(self, statuses: Iterable[tuple[str, Iterable[tuple[str, str]]]]) -> None:
-        """``/diagnostics`` statuses as ``(name, [(key, value), ...])``; the replay node's numbers
-        go into the next history rows (see :func:`replay_numbers`)."""
-        self.replay_status.update(replay_numbers(statuses))
+    def on_status(self, statuses: Iterable[tuple[str, Iterable[tuple[str, str]]]], scope: str | None = None) -> None:
+        """``/diagnostics`` statuses as ``(name, [(key, value), ...])``; the numbers of the replay
+        node serving ``scope`` go into the next history rows (see :func:`replay_numbers`)."""
+        self.replay_status.update(replay_numbers(statuses, scope))
 
     def save_checkpoint(self) -> Path:
         """``checkpoint.pt`` of a training run, ``bc_model.pt`` of a BC run."""
