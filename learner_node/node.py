@@ -22,6 +22,7 @@ from std_msgs.msg import Float64MultiArray
 from ppod_ros.core.protocol import ActionMsg
 from ppod_ros.core.sessions.learner_batch import BatchSession, silence_diagnosis
 from ppod_ros.core.sessions.learner_run import LearnerRun
+from ppod_ros.core.sessions.peers import slots_scope
 from ppod_ros.experiment import build
 from ppod_ros.ros import codecs as rc
 from ppod_ros.ros.params import declare_config
@@ -53,7 +54,7 @@ class LearnerNode(Node):
             unheard_timeout=cfg.ros.unheard_timeout,
         )
         p = cfg.ros.slot_prefix
-        self._slots_in = f"{self.get_namespace().rstrip('/')}/{p}"  # the replay node serving these slots says so
+        self._slots_in = slots_scope(self.get_namespace(), p)  # the replay node serving these slots says so
         self.action_pub = {k: training_publisher(self, Float64MultiArray, p, k, "action") for k in range(self.n)}
         self.step_subs = []  # per slot: its observation and step-record subscriptions
         for k in range(self.n):

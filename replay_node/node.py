@@ -20,7 +20,7 @@ from std_msgs.msg import Float64MultiArray
 
 from ppod_ros.algo.replay import BackgroundSaver
 from ppod_ros.core.protocol import StepMsg
-from ppod_ros.core.sessions.peers import PeerWatch, SlotCoverage
+from ppod_ros.core.sessions.peers import PeerWatch, SlotCoverage, slots_scope
 from ppod_ros.core.sessions.replay_slots import ReplaySession
 from ppod_ros.experiment import build
 from ppod_ros.ros import codecs as rc
@@ -82,7 +82,7 @@ class ReplayNode(Node):
             )
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", qos("diagnostics"))
         self.coverage: SlotCoverage | None = None
-        self._slots_in = f"{self.get_namespace().rstrip('/')}/{ros.slot_prefix}"  # as sim_node announces it
+        self._slots_in = slots_scope(self.get_namespace(), ros.slot_prefix)
         if ros.diagnostics_period > 0:
             self.create_timer(ros.diagnostics_period, self._publish_diagnostics)
             # every sim_node announces its slots on /diagnostics with each message

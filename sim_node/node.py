@@ -25,7 +25,7 @@ from std_srvs.srv import Trigger
 from ppod_ros.algo.sources import LiveSlot, live_seeds
 from ppod_ros.core.config import ConfigError
 from ppod_ros.core.protocol import StepMsg
-from ppod_ros.core.sessions.peers import format_slots
+from ppod_ros.core.sessions.peers import format_slots, slots_scope
 from ppod_ros.core.sessions.sim_slots import SimSession
 from ppod_ros.envs.teleop import twist_to_action
 from ppod_ros.experiment import build
@@ -89,11 +89,11 @@ class SimNode(Node):
         # who serves which slots, unique across the machines of a run (replay_node's SlotCoverage)
         self._announce = {
             "slots": format_slots(lives),
-            "slots_in": f"{self.get_namespace().rstrip('/')}/{p}",  # stacks in other namespaces are not ours
+            "slots_in": slots_scope(self.get_namespace(), p),  # stacks in other namespaces are not ours
             "instance": f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}",  # a pid may repeat
         }
         self.get_logger().info(
-            f"{cfg.env_id}: slots {first}..{first + num - 1} in namespaces {self.get_namespace().rstrip('/')}/{p}<k>, "
+            f"{cfg.env_id}: slots {first}..{first + num - 1} in namespaces {slots_scope(self.get_namespace(), p)}<k>, "
             f"mode {ros.mode}, {self.codec.kind} observations {self.codec.shape}"
         )
 

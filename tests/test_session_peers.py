@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from ppod_ros.core.sessions.peers import PeerWatch, SlotCoverage, format_slots, parse_slots
+from ppod_ros.core.sessions.peers import PeerWatch, SlotCoverage, format_slots, parse_slots, slots_scope
 
 
 def test_the_first_source_is_the_baseline_and_a_new_gid_is_a_restart():
@@ -107,3 +107,8 @@ def test_only_announcements_of_this_stack_count():
     assert cov.problems(0.0)[0] == [0, 1, 2, 3]
     cov.announce_status("ppod/sim_node", ann, "/env", 0.5)
     assert cov.problems(0.5) == ([], {}) and cov.servers(0.5)[0] == ["sim_node@b:1:x"]
+
+
+def test_the_slots_scope_is_the_namespace_and_the_slot_prefix():
+    assert slots_scope("/", "env") == "/env"  # the root namespace
+    assert slots_scope("/robot", "env") == slots_scope("/robot/", "env") == "/robot/env"

@@ -42,6 +42,13 @@ class PeerWatch:
 
 
 # --- which simulator serves each slot, across hosts ---------------------------------------------
+def slots_scope(namespace: str, slot_prefix: str) -> str:
+    """The ``slots_in`` value of a node's ``/diagnostics`` status: its namespace and slot prefix,
+    the slots it works on. sim_node announces it, the replay node and the learner read only the
+    statuses of their own scope, so stacks in other namespaces of the same domain are not theirs."""
+    return f"{namespace.rstrip('/')}/{slot_prefix}"
+
+
 def format_slots(slots: Iterable[int]) -> str:
     """``[0, 1, 2, 5, 7, 8]`` -> ``'0-2,5,7-8'`` (empty: ``''``)."""
     out: list[str] = []
