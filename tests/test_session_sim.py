@@ -133,6 +133,28 @@ def test_a_failing_env_abandons_its_episode_and_keeps_running():
     assert ok and port.published[-1][1].t == 0
 
 
+def test_a_failed_reset_still_drops_the_running_episode():
+    """The caller asked for a new episode: the old one is over even when ``env.reset`` fails (the env
+    state is unknown): its step is no longer re-sent and an answer to it steps nothing."""
+    s, port = session(resend_timeout=1.0)
+    s.on_reset(0, now=0.0)
+    s0 = port.published[-1][1]
+    live = s.slots[0].live
+
+    def boom(**_):
+        raise RuntimeError("no GL context")
+
+    live.env.reset = boom
+    ok, why = s.on_reset(0, now=0.5)
+    assert not ok and "no GL context" in why
+    assert s.resend_due(now=5.0) == []  # the dropped episode's step is not re-sent
+    s.on_action(0, answer(s0), now=5.1)  # a late answer to the dropped episode
+    assert len(port.published) == 1 and s.stats(6.0)["steps"] == 0
+    del live.env.reset  # the env recovers: the next reset starts over
+    ok, _ = s.on_reset(0, now=6.0)
+    assert ok and port.published[-1][1].t == 0
+
+
 def test_module_imports_no_ros():
     code = "import sys, ppod_ros.core.sessions.sim_slots; print(any(m.startswith('rclpy') for m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout

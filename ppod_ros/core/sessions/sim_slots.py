@@ -8,7 +8,8 @@ action for its pending step). The session decides what every input means:
   (``answers_not_ours``); the answer to the final step only carries a value for the record;
   an answer for a step not pending is dropped; a failing ``env.step`` abandons the episode instead
   of taking the process down.
-* ``on_reset``: the reset service: a new episode (there is no auto-reset: the scheduler starts them).
+* ``on_reset``: the reset service: a new episode (there is no auto-reset: the scheduler starts them);
+  the running episode is dropped even if ``env.reset`` fails.
 * ``resend_due(now)``: an unanswered step is re-published after ``resend_timeout`` (lost messages,
   late subscribers; the re-sends are also the slot's heartbeat for the replay node).
 * ``realtime_tick(now)``: tele-op mode, every slot steps on the latest ``cmd_vel`` twist (none, or
@@ -106,11 +107,14 @@ class SimSession:
         self._publish(s, step, now)
 
     def on_reset(self, slot: int, now: float) -> tuple[bool, str]:
-        """Start a new episode; ``(True, uid)`` or ``(False, why)``. A running episode is dropped."""
+        """Start a new episode; ``(True, uid)`` or ``(False, why)``. A running episode is dropped, also
+        when the reset fails (the env's state is then unknown: nothing more is stepped or re-sent)."""
         s = self.slots[slot]
         try:
             step = s.live.start()
         except Exception as exc:  # noqa: BLE001 - reported to the caller of the service
+            s.live.done = True
+            s.awaiting = None
             return False, f"env.reset failed: {exc!r}"
         s.episodes += 1
         s.twist_time = -1e9
