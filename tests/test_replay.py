@@ -52,6 +52,31 @@ def test_priority_is_max_value_ignoring_nan():
     assert episode_priority([]) == -math.inf
 
 
+def test_priority_leaves_out_the_value_of_a_terminal_state(tmp_path):
+    """V(s_T) of a terminal s_T is never a training target (GAE bootstraps 0 there): it does not rank
+    a failure; after a time-limit cut it is the critic's estimate of what was left, and counts."""
+    assert episode_priority([0.1, 0.3, 0.9], terminal=True) == 0.3
+    assert episode_priority([0.1, 0.3, 0.9], terminal=False) == 0.9
+    assert episode_priority([0.9], terminal=True) == -math.inf  # no state the agent acted in
+    crashed = ep(values=[0.1, 0.2, 0.1, 0.2, 5.0])  # the crash state's guess is 5.0
+    cut = ep(values=[0.1, 0.2, 0.1, 0.2, 0.6])
+    cut.terminated[:] = False
+    cut.truncated[-1] = True
+    assert crashed.ends_terminal and not cut.ends_terminal
+    st = ReplayStore(ReplayConfig(rho=0.0, phi=0.5, dv_capacity=1, dr_capacity=2), seed=0)
+    assert st.add_episode(crashed) == "dv" and st.dv_priorities().tolist() == [0.2]
+    assert st.add_episode(cut) == "dv" and st.dv_priorities().tolist() == [0.6]  # 0.6 > 0.2 replaces it
+    st.refresh_values(st.dv_ids()[0], np.full(5, 0.1))
+    assert st.dv_priorities()[0] == pytest.approx(0.1)
+    crash_store = ReplayStore(ReplayConfig(rho=0.0, phi=0.5, dv_capacity=1, dr_capacity=2), seed=0)
+    crash_store.add_episode(ep(values=[0.1, 0.2, 0.1, 0.2, 5.0]))
+    crash_store.refresh_values(crash_store.dv_ids()[0], np.array([np.nan, np.nan, 0.4, np.nan, 7.0]))
+    assert crash_store.dv_priorities()[0] == pytest.approx(0.4)  # the refreshed V(s_T) is left out too
+    crash_store.save(tmp_path / "replay")
+    back = ReplayStore.load(tmp_path / "replay", ReplayConfig(rho=0.0, phi=0.5, dv_capacity=1, dr_capacity=2))
+    assert back.dv_priorities()[0] == pytest.approx(0.4)  # and so it is when the store is loaded
+
+
 def test_probabilities_single_and_equal_entries_are_uniform():
     for shift in ("nonneg", "min"):
         assert sampling_probabilities([3.0], 10, shift=shift).tolist() == [1.0]

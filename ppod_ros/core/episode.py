@@ -66,6 +66,11 @@ class Episode:
         return float(np.sum(self.rewards))
 
     @property
+    def ends_terminal(self) -> bool:
+        """``s_T`` is a terminal state (not a time-limit cut): ``V(s_T)`` is no estimate of any return."""
+        return bool(len(self) and self.terminated[-1])
+
+    @property
     def success(self) -> bool:
         """Success as recorded in ``meta`` (set by whoever knows the task's rule)."""
         return bool(self.meta.get("success", False))

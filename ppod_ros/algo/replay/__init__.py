@@ -18,6 +18,8 @@ success goes first). Sampled uniformly.
 D_V. Unsuccessful live episodes, prioritised by
 
     p_i = max_t V(s_t)                                  (NaN values ignored; no values: p_i = -inf)
+    (t over the episode's states s_0..s_T, less s_T when it is terminal: the critic is never trained on a
+    terminal state (GAE bootstraps 0 there), so its V(s_T) must not rank a failure that crashed)
     q_i = p_i - m + eps                                 (shift so that q_i > 0; eps = PRIORITY_EPS)
     P(i) = q_i^alpha / sum_k q_k^alpha                  (alpha = 10: an EXPONENT, not a factor)
 

@@ -156,7 +156,7 @@ class ReplayStore:
     def _new_entry(self, ep: Episode, kind: str, demo: bool = False) -> _Entry:
         # Own copy of meta and values: values are refreshed in place, meta gets 'success'.
         ep = replace(ep, values=np.array(ep.values, dtype=np.float64, copy=True), meta=dict(ep.meta))
-        e = _Entry(self._next_id, ep, kind, demo, episode_priority(ep.values))
+        e = _Entry(self._next_id, ep, kind, demo, episode_priority(ep.values, ep.ends_terminal))
         self._next_id += 1
         self._by_id[e.id] = e
         return e
@@ -197,7 +197,7 @@ class ReplayStore:
         if self.schedule.phi <= 0.0 or cap <= 0:
             self.counters["dv_ignored"] += 1
             return "ignored"
-        p = episode_priority(ep.values)
+        p = episode_priority(ep.values, ep.ends_terminal)
         if len(self._dv) < cap:
             e = self._new_entry(ep, "dv")
             e.ep.meta["success"] = False
@@ -302,7 +302,7 @@ class ReplayStore:
         fresh = ~np.isnan(v)
         if fresh.any():
             stored[: v.size][fresh] = v[fresh]
-            e.priority = episode_priority(stored)
+            e.priority = episode_priority(stored, e.ep.ends_terminal)
             e.rev += 1
             self._dv_probs = None
         self.counters["refreshed"] += 1

@@ -180,7 +180,7 @@ def load_store(
                 ep,
                 kind,
                 bool(item.get("demo", False)),
-                episode_priority(ep.values),
+                episode_priority(ep.values, ep.ends_terminal),
                 int(item.get("rev", 0)),
             )
             (store._dr if kind == "dr" else store._dv).append(e)

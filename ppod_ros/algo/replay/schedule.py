@@ -21,9 +21,13 @@ SOURCES = ("live", "dr", "dv")
 # ---------------------------------------------------------------------------------------------
 # priorities
 # ---------------------------------------------------------------------------------------------
-def episode_priority(values) -> float:
-    """p = max_t V(s_t) over the finite values; ``-inf`` for an episode without any."""
+def episode_priority(values, terminal: bool = False) -> float:
+    """p = max_t V(s_t) over the finite values; ``-inf`` for an episode without any. ``terminal``:
+    ``s_T`` is a terminal state, so ``V(s_T)`` is left out: the critic is never trained there (GAE
+    bootstraps 0), and its guess must not rank a failure that ended in a crash."""
     v = np.asarray(values, dtype=np.float64).reshape(-1)
+    if terminal:
+        v = v[:-1]
     v = v[np.isfinite(v)]
     return float(v.max()) if v.size else -math.inf
 
