@@ -28,6 +28,7 @@ from typing import Protocol
 import numpy as np
 
 from ppod_ros.algo.sources import InvalidAction, LiveSlot, StepError
+from ppod_ros.core.config import RosConfig
 from ppod_ros.core.protocol import ActionMsg, StepMsg
 
 
@@ -59,8 +60,8 @@ class SimSession:
         slots: dict[int, LiveSlot],
         out: SimPort,
         *,
-        resend_timeout: float = 2.0,
-        cmd_vel_timeout: float = 0.5,
+        resend_timeout: float = RosConfig.resend_timeout,  # the config's defaults: one per key
+        cmd_vel_timeout: float = RosConfig.cmd_vel_timeout,
         twist_to_action: Callable[[float, float], int] | None = None,
     ):
         self.slots = {k: SimSlot(k, live) for k, live in slots.items()}
