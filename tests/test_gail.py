@@ -10,7 +10,7 @@ from gymnasium.spaces import Box, Discrete
 
 from ppod_ros.algo.gail import Discriminator, GailReward, relabel_rewards
 from ppod_ros.algo.storage import RolloutStorage
-from ppod_ros.core.config import GailConfig
+from ppod_ros.core.config import ConfigError, GailConfig, load_config
 
 
 def gail_cfg(**kw) -> GailConfig:
@@ -50,7 +50,7 @@ def test_discriminator_separates_two_distributions(grad_pen):
 
 
 def test_reward_is_minus_log_one_minus_d_clipped():
-    disc = Discriminator((4,), np.float32, Box(-1, 1, (2,)), gail_cfg(reward_clip=3.0))
+    disc = Discriminator((4,), np.float32, Box(-1, 1, (2,)), gail_cfg(reward="positive", reward_clip=3.0))
     obs = torch.randn(64, 4) * 3
     act = torch.randn(64, 2)
     with torch.no_grad():
@@ -62,6 +62,25 @@ def test_reward_is_minus_log_one_minus_d_clipped():
     with torch.no_grad():
         disc.head[-1].bias.fill_(50.0)  # D -> 1: -log(1 - D) -> inf, clipped
     assert torch.allclose(disc.reward(obs, act), torch.full((64,), 3.0))
+
+
+def test_the_default_reward_is_log_d_minus_log_one_minus_d_zero_where_d_cannot_tell():
+    """log D - log(1 - D) (the paper's code base): no survival bonus where D = 1/2, negative below."""
+    disc = Discriminator((4,), np.float32, Box(-1, 1, (2,)), gail_cfg(reward_clip=3.0))
+    assert disc.cfg.reward == "logit"
+    obs, act = torch.randn(64, 4) * 3, torch.randn(64, 2)
+    r = disc.reward(obs, act, chunk=10)
+    d = torch.sigmoid(disc.logits(obs, act)).detach()
+    assert torch.allclose(r, (torch.log(d) - torch.log1p(-d)).clamp(-3.0, 3.0), atol=1e-4)
+    with torch.no_grad():
+        for p in disc.head[-1].parameters():
+            p.zero_()  # f = 0: D = 1/2 everywhere
+    assert torch.equal(disc.reward(obs, act), torch.zeros(64))
+    with torch.no_grad():
+        disc.head[-1].bias.fill_(-50.0)  # D -> 0: clipped at -reward_clip
+    assert torch.allclose(disc.reward(obs, act), torch.full((64,), -3.0))
+    with pytest.raises(ConfigError, match="gail.reward"):
+        load_config(overrides=["algo=gail", "gail.reward=log"])
 
 
 def test_discrete_actions_are_one_hot():
@@ -80,7 +99,8 @@ def test_image_discriminator_update_and_reward():
     loss = disc.update(eo, a, po, a)
     assert np.isfinite(loss)
     r = disc.reward(po, a)
-    assert r.shape == (16,) and (r >= 0).all()
+    clip = disc.cfg.reward_clip
+    assert r.shape == (16,) and torch.allclose(r, disc.logits(po, a).detach().clamp(-clip, clip), atol=1e-5)
 
 
 def test_relabel_rewards_replaces_storage_rewards_before_returns():

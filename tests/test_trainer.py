@@ -256,14 +256,19 @@ def test_gail_reward_is_what_ppo_optimises(tmp_path):
     orig = tr.learner.storage.compute_returns
 
     def spy(last_values, gamma, lam):
-        seen["rewards"] = tr.learner.storage.rewards.copy()
+        st = tr.learner.storage
+        seen["rewards"] = st.rewards.copy()
+        disc = tr.learner.reward_transform.disc
+        obs, act = st.obs.reshape(-1, *st.obs_shape), st.actions.reshape(-1, st.action_dim)
+        seen["disc"] = disc.reward(obs, act).numpy().reshape(st.rewards.shape)
         orig(last_values, gamma, lam)
 
     tr.learner.storage.compute_returns = spy
     tr.run()
     r = seen["rewards"]
-    # corridor env rewards are 0 except at the goal; -log(1 - D) is strictly positive and varies
-    assert np.all(r > 0) and r.std() > 0
+    # corridor env rewards are 0 except at the goal; the GAIL reward is the discriminator's and varies
+    np.testing.assert_allclose(r, seen["disc"], rtol=1e-5, atol=1e-6)
+    assert r.std() > 0 and np.count_nonzero(r) == r.size
     assert np.isfinite(tr.learner.reward_transform.last_loss)
 
 

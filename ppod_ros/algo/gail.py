@@ -7,11 +7,16 @@ labelled 0 (as in pytorch-a2c-ppo-acktr's GAIL, the code base of the paper)::
     L_D = BCE(f(s_E, a_E), 1) + BCE(f(s_pi, a_pi), 0) + grad_pen * E[(||grad_x f(x_mix)||_2 - 1)^2]
 
 with the optional gradient penalty on random interpolations ``x_mix`` of expert and policy inputs
-(``grad_pen``, default 10 as there; 0 disables it). The policy reward is::
+(``grad_pen``, default 10 as there; 0 disables it). The policy reward (``gail.reward``) is::
 
-    r(s, a) = -log(1 - D(s, a)) = softplus(f(s, a)),   clipped to [0, reward_clip]
+    logit (default):  r(s, a) = log D - log(1 - D) = f(s, a),            clipped to [-reward_clip, reward_clip]
+    positive:         r(s, a) = -log(1 - D(s, a)) = softplus(f(s, a)),   clipped to [0, reward_clip]
 
-which is positive and grows as the policy fools the discriminator.
+Both grow as the policy fools the discriminator. ``logit`` is what the paper's code base gives PPO
+(which also divides it by a running std of its discounted sum; not done here); it is 0 where the
+discriminator cannot tell (D = 1/2). ``positive`` (Ho and Ermon's form) pays about
+0.69 for every step the policy survives there, so on tasks that end at their goal (the arenas, the
+corridor) it rewards *not* finishing: a survival bonus no expert showed.
 
 Inputs: vector observations go through an MLP together with the action; camera observations
 (uint8 ``(H, W, 3k)``, scaled by 1/255) through a small CNN whose features are concatenated with
@@ -168,13 +173,19 @@ class Discriminator(nn.Module):
     # ------------------------------------------------------------------ reward
     @torch.no_grad()
     def reward(self, obs, actions, chunk: int = 4096) -> torch.Tensor:
-        """``-log(1 - D(s, a)) = softplus(f(s, a))`` clipped to ``[0, reward_clip]``, shape ``(B,)``."""
+        """The policy reward, shape ``(B,)``: ``f(s, a)`` clipped to ``[-reward_clip, reward_clip]``
+        (``logit``), or ``softplus(f(s, a))`` clipped to ``[0, reward_clip]`` (``positive``)."""
         self.eval()
         obs, actions = to_tensor(obs), to_tensor(actions)
         n = obs.shape[0]
-        out = [F.softplus(self.logits(obs[i : i + chunk], actions[i : i + chunk])) for i in range(0, n, chunk)]
-        r = torch.cat(out) if out else torch.zeros(0)
-        return r.clamp(0.0, float(self.cfg.reward_clip))
+        out = [self.logits(obs[i : i + chunk], actions[i : i + chunk]) for i in range(0, n, chunk)]
+        f = torch.cat(out) if out else torch.zeros(0)
+        clip = float(self.cfg.reward_clip)
+        if self.cfg.reward == "positive":
+            return F.softplus(f).clamp(0.0, clip)
+        if self.cfg.reward != "logit":
+            raise ValueError(f"gail.reward must be 'logit' or 'positive', got {self.cfg.reward!r}")
+        return f.clamp(-clip, clip)
 
 
 def relabel_rewards(
@@ -198,7 +209,7 @@ def relabel_rewards(
 
 class GailReward:
     """The learner's reward transform for GAIL: before returns are computed, fit the discriminator
-    on the expert pairs vs. this rollout's ``(s, a)``, then let its reward ``-log(1 - D(s, a))``
+    on the expert pairs vs. this rollout's ``(s, a)``, then let its reward (``gail.reward``)
     replace the env reward in the rollout (the authors' code never let it reach the rollouts)."""
 
     def __init__(self, disc: Discriminator, expert_obs: np.ndarray, expert_actions: np.ndarray, cfg: GailConfig):

@@ -137,8 +137,10 @@ class GailConfig:
     """discriminator activation: tanh | relu"""
     grad_pen: float = 10.0
     """gradient-penalty weight (0: none)"""
+    reward: str = "logit"
+    """policy reward: logit, log D - log(1 - D) (the paper's code base) | positive, -log(1 - D) (Ho and Ermon)"""
     reward_clip: float = 10.0
-    """upper clip of the reward -log(1 - D(s, a))"""
+    """clip of the reward: [-clip, clip] (logit), [0, clip] (positive)"""
     cnn_features: int = 256
     """features of the discriminator's CNN on image observations"""
 
@@ -472,6 +474,8 @@ def validate(cfg: Config) -> None:
         raise ConfigError(f"ros.mode must be 'lockstep' or 'realtime' (got '{cfg.ros.mode}')")
     if cfg.model.cnn_precision not in ("float32", "bfloat16"):
         raise ConfigError(f"model.cnn_precision must be 'float32' or 'bfloat16' (got '{cfg.model.cnn_precision}')")
+    if cfg.gail.reward not in ("logit", "positive"):
+        raise ConfigError(f"gail.reward must be 'logit' or 'positive' (got '{cfg.gail.reward}')")
     if cfg.model.kind not in ("", "mlp", "cnn_gru"):
         raise ConfigError(f"model.kind must be '', 'mlp' or 'cnn_gru' (got '{cfg.model.kind}')")
 
