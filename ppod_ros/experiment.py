@@ -37,7 +37,7 @@ from ppod_ros.algo.sources import Coordinator
 from ppod_ros.core.config import Config, ConfigError, effective_replay
 from ppod_ros.core.episode import Episode
 from ppod_ros.core.registry import Algorithm, algorithm
-from ppod_ros.io.bags import EpisodeFileError, read_episode
+from ppod_ros.io.bags import EpisodeFileError, episode_bags, read_episode
 from ppod_ros.io.files import atomic_write
 
 if TYPE_CHECKING:  # torch is imported by the parts that use it: the sim and replay nodes never load it
@@ -119,9 +119,7 @@ def demo_bags(demo_dir: str) -> list[Path]:
     path = Path(demo_dir)
     if not path.is_dir():
         raise ConfigError(f"demo_dir '{demo_dir}' is not a folder (make demos with `ppod demos make`)")
-    return sorted(path.glob("*.mcap")) + sorted(
-        p for p in path.iterdir() if p.is_dir() and (p / "metadata.yaml").exists()
-    )
+    return episode_bags(path)
 
 
 @dataclass

@@ -158,3 +158,50 @@ def test_human_like_lunar_lander_demos_are_successes_and_reproducible(tmp_path):
     scripted = make_scripted_demos("sparse_lunar_lander", 2, tmp_path / "c", log=lambda s: None)
     assert not np.array_equal(read_episode(scripted[0]).actions, read_episode(a[0]).actions)
     assert main(["make", "corridor", "--demonstrator", "human", "--out", str(tmp_path / "d")]) == 2
+
+
+def test_demos_make_refuses_a_folder_holding_bags_before_running_and_force_replaces_them(tmp_path, capsys):
+    from ppod_ros.tools.demos import main
+
+    out = tmp_path / "corridor"
+    assert main(["make", "corridor", "--out", str(out)]) == 0
+    bag = out / "demo_000.mcap"
+    before = bag.read_bytes()
+    (out / "demo_007.mcap").write_bytes(before)  # a bag an earlier, larger set left
+    capsys.readouterr()
+    assert main(["make", "corridor", "--out", str(out), "--seed", "3"]) == 2
+    err = capsys.readouterr().err
+    assert "holds 2 episode bag(s) already" in err and "--force" in err and "Traceback" not in err
+    assert bag.read_bytes() == before and (out / "demo_007.mcap").exists()  # nothing touched
+    assert main(["make", "corridor", "--out", str(out), "--force"]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["demo_000.mcap"]  # the stale bag is not trained on
+    assert main(["check", str(out), "--task", "corridor"]) == 0
+    (tmp_path / "file").write_text("x")
+    assert main(["make", "corridor", "--out", str(tmp_path / "file")]) == 2
+    assert "is not a folder" in capsys.readouterr().err
+    assert main(["make", "corridor", "--n", "0", "--out", str(tmp_path / "none")]) == 2
+
+
+def test_demos_check_counts_bag_folders_and_fails_on_a_folder_without_bags(tmp_path, capsys):
+    from ppod_ros.io.bags import write_episode
+    from ppod_ros.tools.demos import main, make_scripted_demos
+
+    (tmp_path / "empty").mkdir()
+    assert main(["check", str(tmp_path / "empty")]) == 1
+    assert "no episode bags in" in capsys.readouterr().err
+    [bag] = make_scripted_demos("corridor", 1, tmp_path / "d", log=lambda s: None)
+    from ppod_ros.io.bags import read_episode
+
+    write_episode(tmp_path / "d" / "as_folder", read_episode(bag))  # a bag folder, as training loads too
+    capsys.readouterr()
+    assert main(["check", str(tmp_path / "d")]) == 0
+    assert "2 valid, 0 invalid" in capsys.readouterr().out
+
+
+def test_demos_make_of_an_arena_refuses_options_that_do_not_apply(tmp_path, capsys):
+    from ppod_ros.tools.demos import main
+
+    assert main(["make", "one_box_easy_mini", "--n", "3", "--out", str(tmp_path)]) == 2
+    assert main(["make", "one_box_easy_mini", "--demonstrator", "human", "--out", str(tmp_path)]) == 2
+    assert "do not apply" in capsys.readouterr().err and not any(tmp_path.iterdir())
+    assert main(["make", "no_such_task"]) == 2

@@ -171,6 +171,12 @@ def test_make_arena_demos_and_cli(tmp_path):
     ep = read_episode(paths[0])
     assert ep.meta["seed"] >= 4 and ep.meta["success"] and ep.meta["env_id"] == "ppod_ros/OneBoxEasyMini-v0"
     assert demo_path("one_box_easy_mini", tmp_path) == paths[0]
+    # `ppod demos make TASK --out DIR` writes DIR/demo_000.mcap, a folder `demo_dir` can name
+    from ppod_ros.tools.demos import main as demos_main
+
+    assert demos_main(["make", "one_box_easy_mini", "--seed", "4", "--out", str(tmp_path / "mine")]) == 0
+    assert [p.name for p in (tmp_path / "mine").iterdir()] == ["demo_000.mcap"]
+    assert demos_main(["make", "one_box_easy_mini", "--out", str(tmp_path / "mine")]) == 2  # refused, kept
     # pictures from the CLI
     assert (
         main(["strip", "one_box_easy_mini", "--demo", str(paths[0]), "--frames", "4", "--out", str(tmp_path / "s.png")])

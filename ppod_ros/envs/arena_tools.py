@@ -131,29 +131,38 @@ def make_arena_demos(
     ``tasks``: names as in :data:`ALL_TASK_NAMES` (default all eight, full and ``_mini``). The demo
     of a task comes from the first seed ``seed, seed + 1, ...`` whose episode succeeds.
     """
+    out_dir = DATA_DIR if out_dir is None else Path(out_dir)
+    return [
+        make_arena_demo(name, out_dir / name / "demo_000.mcap", seed, overwrite, max_tries, log)
+        for name in _names(tasks)
+    ]
+
+
+def make_arena_demo(task: str, path, seed: int = 0, overwrite: bool = True, max_tries: int = 20, log=print) -> Path:
+    """Record ``task``'s tele-operator demonstration (the first of the seeds ``seed, seed + 1, ...``
+    whose episode succeeds) into the bag ``path``; ``FileExistsError`` before any episode is run if
+    ``path`` exists and ``overwrite`` is false."""
     from ppod_ros.io.bags import write_episode
 
-    out_dir = DATA_DIR if out_dir is None else Path(out_dir)
-    paths = []
-    for name in _names(tasks):
-        base, reduced = parse_task(name)
-        env = make_arena(base, reduced=reduced)
-        try:
-            for k in range(max_tries):
-                ep, _ = record_teleop_episode(env, seed + k)
-                if ep.success:
-                    break
-            else:
-                raise RuntimeError(f"{name}: the tele-operator failed on seeds {seed}..{seed + max_tries - 1}")
-        finally:
-            env.close()
-        path = out_dir / name / "demo_000.mcap"
-        path.parent.mkdir(parents=True, exist_ok=True)
-        write_episode(path, ep, overwrite=overwrite)
-        size = path.stat().st_size
-        log(f"{path}: seed {ep.meta['seed']}, {len(ep)} steps, return {ep.ret:.3f}, {size / 1e6:.2f} MB")
-        paths.append(path)
-    return paths
+    name, path = _names([task])[0], Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists")
+    base, reduced = parse_task(name)
+    env = make_arena(base, reduced=reduced)
+    try:
+        for k in range(max_tries):
+            ep, _ = record_teleop_episode(env, seed + k)
+            if ep.success:
+                break
+        else:
+            raise RuntimeError(f"{name}: the tele-operator failed on seeds {seed}..{seed + max_tries - 1}")
+    finally:
+        env.close()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_episode(path, ep, overwrite=overwrite)
+    size = path.stat().st_size
+    log(f"{path}: seed {ep.meta['seed']}, {len(ep)} steps, return {ep.ret:.3f}, {size / 1e6:.2f} MB")
+    return path
 
 
 def demo_path(task: str, demo_dir=None, create: bool = True) -> Path:

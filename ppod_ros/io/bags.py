@@ -141,6 +141,14 @@ def _custom_data(ep: Episode, uid: int, obs_topic: str, checksum: int, step_ns: 
 # ---------------------------------------------------------------------------------------------
 # writing
 # ---------------------------------------------------------------------------------------------
+def episode_bags(folder) -> list[Path]:
+    """The episode bags in ``folder``: its ``*.mcap`` files, then its bag folders (with ``metadata.yaml``)."""
+    folder = Path(folder)
+    return sorted(folder.glob("*.mcap")) + sorted(
+        p for p in folder.iterdir() if p.is_dir() and (p / "metadata.yaml").exists()
+    )
+
+
 def write_episode(
     path,
     ep: Episode,

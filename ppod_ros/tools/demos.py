@@ -4,8 +4,9 @@
     ppod demos make sparse_reacher --n 10 --out DIR
     ppod demos make sparse_lunar_lander --demonstrator human   # -> .../sparse_lunar_lander_human
     ppod demos make one_box_easy_mini              # arena demos come from the scripted tele-operator
+    ppod demos make corridor --force               # replace the bags the folder holds (else: refused)
     ppod demos info DIR_OR_BAG                     # one line per episode: length, return, success, task
-    ppod demos check DIR_OR_BAG [--task NAME]      # exit 1 if any bag is invalid (names file and problem)
+    ppod demos check DIR_OR_BAG [--task NAME]      # exit 1 if any bag is invalid (names file and problem) or none
     ppod demos record --config CFG --out DIR [--teleop keyboard|scripted|none] [--n N]
                                                    # tele-operate a realtime sim_node over ROS, one bag per episode
 
@@ -17,6 +18,7 @@ capture path a human uses (:mod:`ppod_ros.tools.capture`).
 from __future__ import annotations
 
 import argparse
+import shutil
 import sys
 from pathlib import Path
 
@@ -42,20 +44,31 @@ HUMAN_LIKE = {"sparse_lunar_lander": "lunar_lander_human"}
 
 
 def make_scripted_demos(
-    task: str, n: int | None = None, out: Path | None = None, seed: int = 0, log=print, demonstrator: str = "scripted"
+    task: str,
+    n: int | None = None,
+    out: Path | None = None,
+    seed: int = 0,
+    log=print,
+    demonstrator: str = "scripted",
+    force: bool = False,
 ) -> list[Path]:
+    """``n`` successful demos of ``task`` into ``out`` as ``demo_000.mcap``, ...; ``FileExistsError``
+    (before any episode is run) if ``out`` holds episode bags already, unless ``force``."""
     import ppod_ros.envs  # noqa: F401
     from ppod_ros.envs import scripted
     from ppod_ros.io.bags import write_episode
 
     env_id, ctrl_name, n_default, reset_options = SCRIPTED[task]
     n = n_default if n is None else n
+    if n < 1:
+        raise ValueError(f"--n must be >= 1, got {n}")
     controller = getattr(scripted, ctrl_name)
     if demonstrator == "human":
         if task not in HUMAN_LIKE:
             raise ValueError(f"no human-like demonstrator for {task} (there is one for {', '.join(HUMAN_LIKE)})")
         controller = getattr(scripted, HUMAN_LIKE[task])(seed=seed)
     out = (default_dir(task + ("_human" if demonstrator == "human" else ""))) if out is None else Path(out)
+    check_out(out, force)
     out.mkdir(parents=True, exist_ok=True)
     # a human-like demonstrator fails often: try enough seeds for n successes
     tries = None if demonstrator != "human" else 20 * n + 20
@@ -65,17 +78,40 @@ def make_scripted_demos(
         ep.meta["task"] = task
         ep.meta["source"] = "human_like" if demonstrator == "human" else "scripted"
         p = out / f"demo_{i:03d}.mcap"
-        write_episode(p, ep)
+        write_episode(p, ep, overwrite=force)
         paths.append(p)
         log(f"{p}: {len(ep)} steps, return {ep.ret:.3f}")
     return paths
 
 
+def check_out(out: Path, force: bool) -> None:
+    """Refuse (``FileExistsError``) an output that is not a folder, or a folder that holds episode
+    bags already (training loads every bag of a demo folder), unless ``force``: nothing is run first."""
+    from ppod_ros.io.bags import episode_bags
+
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"--out {out} is not a folder")
+    old = episode_bags(out) if out.is_dir() else []
+    if old and not force:
+        names = ", ".join(p.name for p in old[:3]) + (f" and {len(old) - 3} more" if len(old) > 3 else "")
+        raise FileExistsError(
+            f"{out} holds {len(old)} episode bag(s) already ({names}); --force replaces them, or choose another --out"
+        )
+    if old:  # forced: bags this run does not rewrite would be trained on beside the new ones
+        for p in old:
+            if p.is_dir():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+
+
 def _bags(target: Path) -> list[Path]:
+    from ppod_ros.io.bags import episode_bags
+
     if target.is_file() or (target.is_dir() and (target / "metadata.yaml").exists()):
         return [target]
     if target.is_dir():
-        return sorted(target.glob("*.mcap"))
+        return episode_bags(target)
     raise FileNotFoundError(f"{target}: no such file or folder")
 
 
@@ -90,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     mk.add_argument("--n", type=int, help="number of successful demos (default: the task's)")
     mk.add_argument("--out", type=Path, help="output folder (default: ppod_ros/data/demos/TASK)")
+    mk.add_argument("--force", action="store_true", help="replace the episode bags the output folder holds")
     mk.add_argument("--seed", type=int, default=0)
     mk.add_argument(
         "--demonstrator",
@@ -114,22 +151,29 @@ def main(argv: list[str] | None = None) -> int:
 
         return record_main(args)
     if args.cmd == "make":
-        if args.task in SCRIPTED:
-            try:
-                make_scripted_demos(args.task, args.n, args.out, args.seed, demonstrator=args.demonstrator)
-            except ValueError as exc:
-                print(f"ppod demos: {exc}", file=sys.stderr)
-                return 2
-            return 0
         base = args.task[:-5] if args.task.endswith("_mini") else args.task
-        if base in ARENA_TASKS:
-            from ppod_ros.envs.arena_tools import make_arena_demos
+        try:
+            if args.task in SCRIPTED:
+                make_scripted_demos(
+                    args.task, args.n, args.out, args.seed, demonstrator=args.demonstrator, force=args.force
+                )
+            elif base in ARENA_TASKS:
+                from ppod_ros.envs.arena_tools import make_arena_demo
 
-            out = args.out if args.out is not None else DATA_DIR
-            make_arena_demos(out, tasks=[args.task], seed=args.seed)
-            return 0
-        print(f"ppod demos: unknown task '{args.task}'", file=sys.stderr)
-        return 2
+                if args.n not in (None, 1) or args.demonstrator != "scripted":
+                    raise ValueError(
+                        "an arena task has one demonstration, by the scripted tele-operator: "
+                        "--n and --demonstrator do not apply"
+                    )
+                out = default_dir(args.task) if args.out is None else args.out
+                check_out(out, args.force)
+                make_arena_demo(args.task, out / "demo_000.mcap", seed=args.seed)
+            else:
+                raise ValueError(f"unknown task '{args.task}'")
+        except (ValueError, FileExistsError) as exc:
+            print(f"ppod demos: {exc}", file=sys.stderr)
+            return 2
+        return 0
 
     from ppod_ros.io.bags import EpisodeFileError, read_episode
 
@@ -138,6 +182,9 @@ def main(argv: list[str] | None = None) -> int:
     except FileNotFoundError as exc:
         print(f"ppod demos: {exc}", file=sys.stderr)
         return 2
+    if not bags:
+        print(f"ppod demos: no episode bags in {args.target}", file=sys.stderr)
+        return 1
     bad = 0
     for bag in bags:
         try:
