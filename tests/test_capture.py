@@ -114,7 +114,7 @@ def test_shadow_teleop_reproduces_the_shipped_demo_and_detects_a_different_sim()
     shadow.close()
 
 
-def test_record_refuses_bad_arguments(tmp_path):
+def test_record_refuses_bad_arguments(ros_env, tmp_path):  # ros_env: a private domain, should DDS start
     def run(*args):
         return subprocess.run(
             [sys.executable, "-m", "ppod_ros.tools.cli", "demos", "record", *args],
@@ -132,6 +132,39 @@ def test_record_refuses_bad_arguments(tmp_path):
     r = run("--config", MINI, "--out", str(tmp_path), "--teleop", "keyboard")
     assert r.returncode == 2 and "needs a terminal" in r.stderr  # stdin is not a TTY here
     assert not any(tmp_path.iterdir())
+    # an --out that cannot take bags is refused before any episode is driven (none is lost at its end)
+    (tmp_path / "a_file").write_text("x")
+    r = run("--config", MINI, "--out", str(tmp_path / "a_file"), "--teleop", "none", "--timeout", "2")
+    assert r.returncode == 2 and "cannot write demonstrations" in r.stderr and "Traceback" not in r.stderr
+    # a bad domain id: one line, no traceback (it is refused before rclpy starts)
+    r = run("--config", MINI, "--out", str(tmp_path / "d"), "--teleop", "none", "--domain-id", "999")
+    assert r.returncode == 2 and "domain id" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_record_gives_the_terminal_back_as_it_was_when_it_cannot_start(ros_env, tmp_path):
+    """The keyboard tele-op switches the terminal to cbreak (no echo) only once everything else has
+    started: a start that fails leaves the user's shell echoing."""
+    import os
+    import pty
+    import termios
+
+    leader, follower = pty.openpty()
+    try:
+        echo_before = termios.tcgetattr(follower)[3] & termios.ECHO
+        assert echo_before
+        r = subprocess.run(
+            [sys.executable, "-m", "ppod_ros.tools.cli", "demos", "record", "--config", MINI]
+            + ["--out", str(tmp_path / "d"), "--teleop", "keyboard", "--domain-id", "999"],
+            stdin=follower,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert r.returncode == 2 and "domain id" in r.stderr and "Traceback" not in r.stderr
+        assert termios.tcgetattr(follower)[3] & termios.ECHO == echo_before
+    finally:
+        os.close(leader)
+        os.close(follower)
 
 
 @pytest.mark.ros

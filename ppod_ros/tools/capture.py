@@ -52,16 +52,19 @@ __all__ = ["DemoWriter", "KEY_BINDINGS", "key_to_twist", "ShadowTeleop", "Captur
 
 
 class _Keyboard:
-    """Non-blocking single-key input from a terminal (cbreak mode, restored on close)."""
+    """Non-blocking single-key input from a terminal: cbreak mode from :meth:`start`, restored on close."""
 
     def __init__(self, stream=None):
-        import termios
-        import tty
-
         self.stream = stream or sys.stdin
         if not self.stream.isatty():
             raise OSError("--teleop keyboard needs a terminal on stdin")
         self.fd = self.stream.fileno()
+        self._saved: list | None = None
+
+    def start(self) -> None:
+        import termios
+        import tty
+
         self._saved = termios.tcgetattr(self.fd)
         tty.setcbreak(self.fd)
 
@@ -80,7 +83,9 @@ class _Keyboard:
     def close(self) -> None:
         import termios
 
-        termios.tcsetattr(self.fd, termios.TCSADRAIN, self._saved)
+        if self._saved is not None:
+            termios.tcsetattr(self.fd, termios.TCSADRAIN, self._saved)
+            self._saved = None
 
 
 # --- scripted --------------------------------------------------------------------------------
@@ -161,7 +166,6 @@ class CaptureNode:
     ):
         from ppod_ros.experiment import make_env
         from ppod_ros.ros import codecs as rc
-        from ppod_ros.ros.topics import qos, slot_topic
         from ppod_ros.tools.topic_tools import CliSession
 
         self.rc = rc
@@ -172,9 +176,22 @@ class CaptureNode:
             self.action_spec = rc.ActionSpec.from_space(env.action_space)
         finally:
             env.close()
-        self.shadow = ShadowTeleop(cfg, slot) if teleop == "scripted" else None
-        self.keyboard = _Keyboard() if teleop == "keyboard" else None
+        self.shadow: ShadowTeleop | None = None
+        self.keyboard: _Keyboard | None = None
+        self.session: CliSession | None = None
+        try:
+            self._start(cfg, slot, teleop, n, domain_id, pause, speed, turn)
+        except BaseException:  # whatever was started stops, and the terminal is given back as it was
+            self.close()
+            raise
 
+    def _start(self, cfg, slot, teleop, n, domain_id, pause, speed, turn) -> None:
+        from ppod_ros.ros.topics import qos, slot_topic
+        from ppod_ros.tools.topic_tools import CliSession
+
+        writer = self.writer
+        self.keyboard = _Keyboard() if teleop == "keyboard" else None  # a terminal is needed: checked first
+        self.shadow = ShadowTeleop(cfg, slot) if teleop == "scripted" else None
         # the ROS defaults (LOCALHOST discovery unless the user set it) apply before rclpy starts
         self.session = CliSession(domain_id, node_name="demo_recorder")
         from geometry_msgs.msg import Twist
@@ -207,6 +224,8 @@ class CaptureNode:
             speed=speed,
             turn=turn,
         )
+        if self.keyboard is not None:  # last: the terminal leaves cooked mode once nothing else can fail
+            self.keyboard.start()
 
     # -- callbacks -> session --
     def _on_obs(self, msg) -> None:
@@ -262,6 +281,7 @@ class CaptureNode:
         """Spin until the session decides: ``n`` episodes kept (0), an error (1: also ``timeout`` s
         without a step in a running episode or an answer to a reset), or ``timeout`` s without the
         simulator's reset service (2); ``timeout`` 0 waits forever."""
+        assert self.session is not None, "run() after close()"
         self.capture.start(time.monotonic(), timeout)
         while True:
             self.session.spin(0.05)
@@ -272,9 +292,13 @@ class CaptureNode:
     def close(self) -> None:
         if self.keyboard is not None:
             self.keyboard.close()
+            self.keyboard = None
         if self.shadow is not None:
             self.shadow.close()
-        self.session.close()
+            self.shadow = None
+        if self.session is not None:
+            self.session.close()
+            self.session = None
 
 
 KEYBOARD_HELP = """keyboard tele-op (teleop_twist_keyboard layout), the command holds until the next key:
@@ -339,6 +363,11 @@ def main(args) -> int:
         meta={"env_id": cfg.env_id},
     )
     try:
+        writer.prepare()
+    except OSError as exc:
+        print(f"ppod demos record: cannot write demonstrations to {args.out}: {exc}", file=sys.stderr)
+        return 2
+    try:
         node = CaptureNode(
             cfg,
             writer,
@@ -351,7 +380,7 @@ def main(args) -> int:
             turn=args.turn,
             log=lambda m: print(m, flush=True),
         )
-    except OSError as exc:
+    except (OSError, ValueError, ConfigError) as exc:  # no terminal, a bad domain id, a bad env
         print(f"ppod demos record: {exc}", file=sys.stderr)
         return 2
     if args.teleop == "keyboard":

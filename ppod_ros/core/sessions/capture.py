@@ -81,6 +81,17 @@ class DemoWriter:
         self.finished = 0
         self.successes = 0
 
+    def prepare(self) -> None:
+        """Make the output folder and check that bags can be written there, before any episode is
+        driven (``OSError`` with the reason): a demonstration must not be lost at its end."""
+        import tempfile
+
+        if self.out_dir.exists() and not self.out_dir.is_dir():
+            raise NotADirectoryError(f"--out {self.out_dir} is not a folder")
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=self.out_dir, prefix=".write-check-"):
+            pass
+
     def next_path(self) -> Path:
         """The first free ``<stem>_NNN.mcap``: bags already in the folder are never overwritten."""
         i = 0
