@@ -319,6 +319,16 @@ def test_message_to_yaml_and_hz_stats():
     assert hz_stats([1.0]) is None
 
 
+def test_topic_hz_says_no_new_messages_once_the_publisher_stops():
+    from ppod_ros.tools.topic_tools import hz_line
+
+    window = [0.0, 0.1, 0.2, 0.3]
+    assert hz_line([], 0) == "waiting for messages"
+    assert hz_line([0.0], 1) == "waiting for messages"  # one message: no interval yet
+    assert hz_line(window, 4).startswith("average rate: 10.000") and "window: 4" in hz_line(window, 4)
+    assert hz_line(window, 0) == "no new messages"  # the same window a second later: not its rate again
+
+
 def test_parameters_markdown_has_one_row_per_parameter():
     import dataclasses
 

@@ -384,6 +384,18 @@ def hz_stats(stamps) -> tuple[float, float, float, float] | None:
     return 1.0 / mean, min(d), max(d), std
 
 
+def hz_line(stamps, new: int) -> str:
+    """What ``ppod topic hz`` prints each second, as ``ros2 topic hz`` does: ``new`` messages came
+    since the last line; none (a publisher that stopped) is said, not the old window's rate again."""
+    if stamps and not new:
+        return "no new messages"
+    st = hz_stats(stamps)
+    if st is None:  # fewer than two messages: no interval yet
+        return "waiting for messages"
+    rate, mn, mx, sd = st
+    return f"average rate: {rate:.3f}\n\tmin: {mn:.3f}s max: {mx:.3f}s std dev: {sd:.5f}s window: {len(stamps)}"
+
+
 def cmd_hz(args) -> int:
     s = CliSession(args.domain_id)
     name = _abs(args.topic_name)
@@ -395,28 +407,26 @@ def cmd_hz(args) -> int:
             return 1
         pubs = _wait_for_publisher(s, name, args.timeout) or []
         stamps: deque = deque(maxlen=args.window)
-        s.node.create_subscription(
-            cls, name, lambda _m: stamps.append(time.monotonic()), _compatible_qos(pubs), raw=True
-        )
+        received = [0]
+
+        def on_msg(_m) -> None:
+            stamps.append(time.monotonic())
+            received[0] += 1
+
+        s.node.create_subscription(cls, name, on_msg, _compatible_qos(pubs), raw=True)
         end = time.monotonic() + args.duration if args.duration else None
         next_print = time.monotonic() + 1.0
-        printed = False
+        printed, seen, last = False, 0, ""
         while s.rclpy.ok(context=s.context) and (end is None or time.monotonic() < end):
             s.spin(min(0.1, max(0.0, next_print - time.monotonic())))
             if time.monotonic() >= next_print:
                 next_print += 1.0
-                st = hz_stats(stamps)
-                if st is None:
-                    if not printed:
-                        print("no new messages" if stamps else "waiting for messages", flush=True)
-                    continue
-                rate, mn, mx, sd = st
-                print(
-                    f"average rate: {rate:.3f}\n\tmin: {mn:.3f}s max: {mx:.3f}s std dev: {sd:.5f}s "
-                    f"window: {len(stamps)}",
-                    flush=True,
-                )
-                printed = True
+                line = hz_line(stamps, received[0] - seen)
+                seen = received[0]
+                if line != last or line.startswith("average rate"):  # a silence is said once
+                    print(line, flush=True)
+                last = line
+                printed = printed or line.startswith("average rate")
         return 0 if printed or not args.duration else 1
     except KeyboardInterrupt:
         return 0
