@@ -136,18 +136,27 @@ class Launcher:
         self.python = python or sys.executable
         self.children = [_Child(s, COLOURS[i % len(COLOURS)]) for i, s in enumerate(specs)]
         self._lock = threading.Lock()
+        self._out_gone = False
         self._stop = threading.Event()
         self.width = max(len(s.name) for s in specs)
 
     # -- output -----------------------------------------------------------------------------
     def say(self, text: str, name: str = "launch", colour: str = "\033[1m") -> None:
+        """One line on the terminal. A terminal that went away (``| tee`` or ``| head`` closed, a
+        dropped ssh session) is given up, not fatal: the stack still stops in order, the children's
+        output still drains into their logs."""
         tag = f"[{name}]".ljust(self.width + 2)
         with self._lock:
-            if self.colour:
-                self.out.write(f"{colour}{tag}{RESET} {text}\n")
-            else:
-                self.out.write(f"{tag} {text}\n")
-            self.out.flush()
+            if self._out_gone:
+                return
+            try:
+                if self.colour:
+                    self.out.write(f"{colour}{tag}{RESET} {text}\n")
+                else:
+                    self.out.write(f"{tag} {text}\n")
+                self.out.flush()
+            except (OSError, ValueError):  # BrokenPipeError, EIO, a closed file
+                self._out_gone = True
 
     def _pump(self, child: _Child, proc: subprocess.Popen) -> None:
         log = None

@@ -1,0 +1,66 @@
+"""The launcher's monitor loop with plain child programs (no ROS): what each exit means, respawns,
+and a terminal that goes away."""
+
+from __future__ import annotations
+
+import io
+import sys
+
+from ppod_ros.tools import launch
+
+
+def spec(name: str, code: str) -> launch.NodeSpec:
+    return launch.NodeSpec(name, "unused", argv=[sys.executable, "-c", code])
+
+
+SLEEPER = "import time\nprint('up', flush=True)\ntime.sleep(60)"
+
+
+def run(tmp_path, specs, **kw) -> tuple[int, str]:
+    out = io.StringIO()
+    code = launch.Launcher(specs, tmp_path / "params.yaml", {}, tmp_path / "logs", out=out, grace=5.0, **kw).run(
+        install_signals=False
+    )
+    return code, out.getvalue()
+
+
+def test_the_learner_exiting_0_stops_the_stack_with_0(tmp_path):
+    code, out = run(tmp_path, [spec("sim_node", SLEEPER), spec("learner_node", "print('done')")])
+    assert code == 0 and "learner_node finished (frame budget reached): stopping the stack" in out
+    assert "sim_node stopped" in out  # stopped by the launcher, not left running
+
+
+def test_a_configuration_error_stops_the_stack_even_with_respawn(tmp_path):
+    code, out = run(tmp_path, [spec("sim_node", SLEEPER), spec("replay_node", "raise SystemExit(2)")], respawn=True)
+    assert code == 1 and "replay_node could not start (configuration error" in out and "respawning" not in out
+
+
+def test_a_dead_node_stops_the_stack_without_respawn_and_is_respawned_up_to_the_limit_with(tmp_path, monkeypatch):
+    code, out = run(tmp_path, [spec("sim_node", SLEEPER), spec("replay_node", "raise SystemExit(1)")])
+    assert code == 1 and "replay_node died (exit code 1)" in out and "replay_node is not respawned" in out
+    monkeypatch.setattr(launch, "MAX_RESPAWNS", 2)
+    code, out = run(
+        tmp_path, [spec("sim_node", SLEEPER), spec("replay_node", "raise SystemExit(1)")], respawn=True, respawn_delay=0
+    )
+    assert code == 1 and out.count("respawning replay_node") == 2 and "(respawn 2/2)" in out
+    assert out.count("started replay_node") == 3
+
+
+def test_a_terminal_that_goes_away_does_not_stop_the_stack_from_stopping_in_order(tmp_path):
+    class Gone(io.StringIO):
+        def write(self, s):
+            raise BrokenPipeError(32, "Broken pipe")
+
+    lines = "".join(f"print('line {i}', flush=True)\n" for i in range(50))
+    code = launch.Launcher(
+        [spec("sim_node", SLEEPER), spec("learner_node", lines)],
+        tmp_path / "params.yaml",
+        {},
+        tmp_path / "logs",
+        out=Gone(),
+        grace=5.0,
+    ).run(install_signals=False)
+    assert code == 0
+    log = (tmp_path / "logs" / "learner_node.log").read_text()
+    assert log.splitlines() == [f"line {i}" for i in range(50)]  # every line reached its log
+    assert (tmp_path / "logs" / "sim_node.log").read_text().startswith("up\n")  # then its SIGINT traceback
