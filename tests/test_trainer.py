@@ -333,6 +333,16 @@ def test_ppod_eval_runs_a_trained_policy_on_unseen_seeds(tmp_path, capsys):
     assert res["mean_length"] > 0 and Path(res["weights"]).name == "checkpoint.pt"
     assert len(res["successes"]) == 3 and np.mean(res["successes"]) == res["success_rate"]
     assert res["deterministic"] is True  # the mode by default, and with --deterministic
+    assert "seeds_trained_on" not in res and "warning" not in capsys.readouterr().err
+    # seeds a training slot began with are not unseen: said, and listed
+    first = cfg.seed * 1000
+    assert (
+        cli(["eval", str(tmp_path), "--episodes", "2", "--seed", str(first + 3), "--out", str(tmp_path / "a/b.json")])
+        == 0
+    )
+    out, err = capsys.readouterr()
+    assert json.loads(out)["seeds_trained_on"] == [first + 3] and "not unseen" in err
+    assert json.loads((tmp_path / "a" / "b.json").read_text())["seeds_trained_on"] == [first + 3]  # --out's folder made
     for flag, deterministic in (("--deterministic", True), ("--stochastic", False)):
         assert cli(["eval", str(tmp_path), "--episodes", "2", flag]) == 0
         assert json.loads(capsys.readouterr().out)["deterministic"] is deterministic

@@ -9,9 +9,10 @@ The run's configuration comes from ``RUN_DIR/config.yaml`` (written by ``ppod tr
 ``RUN_DIR/launch_params.yaml`` (written by ``ppod launch``), the weights from ``checkpoint.pt``
 (the learner of any online algorithm) or ``bc_model.pt`` (BC). The policy acts on its mode
 (``--deterministic``, the default, as in SB3's ``evaluate_policy``) unless ``--stochastic``; the
-episodes use seeds ``--seed, --seed + 1, ...``, which no training slot used (those are
-``seed * 1000 + k``). Prints success rate, mean return, the mean and median episode length and how the
-episodes ended (``endings``: success, failed, time_limit) as JSON; ``--out FILE`` saves them.
+episodes use seeds ``--seed, --seed + 1, ...``, which should be none a training slot began with
+(``seed * 1000 + k``): any that is, is warned about and listed (``seeds_trained_on``). Prints
+success rate, mean return, the mean and median episode length and how the episodes ended
+(``endings``: success, failed, time_limit) as JSON; ``--out FILE`` saves them.
 ``--weights`` evaluates another file of the run instead (a snapshot kept with
 ``log.snapshot_every``: the policy at that point of training). On arena tasks the JSON also has
 each episode's box positions (``box_starts``) and the success per box layout
@@ -109,6 +110,14 @@ def save_video(frames, path: Path, scale: int = 4) -> Path:
     return path
 
 
+def trained_seeds(cfg, seed: int, episodes: int) -> list[int]:
+    """The seeds of ``seed, ..., seed + episodes - 1`` that began a training slot's first episode
+    (``cfg.seed * 1000 + k``): their starts are not unseen."""
+    from ppod_ros.algo.sources import live_seeds
+
+    return sorted(set(live_seeds(cfg, range(cfg.num_envs)).values()) & set(range(seed, seed + episodes)))
+
+
 def evaluate(
     run_dir: Path,
     episodes: int,
@@ -145,6 +154,9 @@ def evaluate(
     finally:
         env.close()
     res.update(run_dir=str(run_dir), weights=str(weights), task=cfg.task, seed=seed, deterministic=deterministic)
+    seen = trained_seeds(cfg, seed, episodes)
+    if seen:
+        res["seeds_trained_on"] = seen
     if any(b is not None for b in rec.box_starts):
         res["box_starts"] = rec.box_starts
         res["success_by_boxes"] = by_boxes(rec.box_starts, res["successes"])
@@ -181,6 +193,12 @@ def main(argv: list[str] | None = None) -> int:
         print("ppod eval: --episodes must be at least 1", file=sys.stderr)
         return 2
     try:
+        if args.out is not None:  # before the episodes run, not after
+            args.out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        print(f"ppod eval: --out {args.out}: {exc}", file=sys.stderr)
+        return 2
+    try:
         res = evaluate(
             args.run_dir,
             args.episodes,
@@ -195,6 +213,13 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as exc:
         print(f"ppod eval: {exc}", file=sys.stderr)
         return 2
+    if res.get("seeds_trained_on"):
+        seen = res["seeds_trained_on"]
+        print(
+            f"ppod eval: warning: seeds {seen[0]}..{seen[-1]} ({len(seen)}) began training episodes of this run "
+            f"(seed {res['seed']} onwards is not unseen; seeds_trained_on in the result)",
+            file=sys.stderr,
+        )
     text = json.dumps(res, indent=2)
     print(text)
     if args.out:
