@@ -84,6 +84,8 @@ def run_one(
     ]
     if resume and method != "bc":
         cmd.append("--resume")
+    else:  # BC again, or a run that stopped before its first checkpoint: it starts over
+        cmd.append("--overwrite")
     print(f"[{method} s{seed}] {'resuming' if resume else 'starting'}: {frames} frames, load {load()}", flush=True)
     t0, load0 = time.perf_counter(), load()
     with open(out / f"{method}_s{seed}.log", "a") as log:

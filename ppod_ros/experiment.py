@@ -50,6 +50,51 @@ Log = Callable[[str], None]
 CHECKPOINT_NAME = "checkpoint.pt"
 
 
+#: what a run writes into ``run_dir`` (``ppod train`` and ``ppod launch``'s nodes): what ``--overwrite`` removes
+RUN_OUTPUTS = (
+    CHECKPOINT_NAME,
+    "replay",
+    "summary.json",
+    "bc_model.pt",
+    "tb",
+    "snapshots",
+    "logs",
+    "config.yaml",
+    "launch_params.yaml",
+)
+#: the files that say a run was trained in ``run_dir``: its checkpoint, its saved store, its result, BC's model
+RUN_MARKERS = (CHECKPOINT_NAME, "replay/index.json", "summary.json", "bc_model.pt")
+
+
+def claim_run_dir(run_dir, *, resume: bool, overwrite: bool, resume_flag: str = "--resume") -> list[str]:
+    """Make ``run_dir`` this run's before anything is written there. A folder holding an earlier run
+    (:data:`RUN_MARKERS`) is refused (``ConfigError`` saying the ways on) unless the run resumes it or
+    ``overwrite`` asks to replace it: then that run's outputs (:data:`RUN_OUTPUTS`, nothing else) are
+    removed. Returns the names removed."""
+    import shutil
+
+    run_dir = Path(run_dir)
+    found = [m for m in RUN_MARKERS if (run_dir / m).exists()]
+    if not found or resume:
+        return []
+    if not overwrite:
+        raise ConfigError(
+            f"run_dir {run_dir} holds a run already ({', '.join(found)}): {resume_flag} continues it, "
+            f"--overwrite replaces it, --set run_dir=DIR starts another beside it"
+        )
+    removed = []
+    for name in RUN_OUTPUTS:
+        p = run_dir / name
+        if p.is_dir() and not p.is_symlink():
+            shutil.rmtree(p)
+        elif p.exists() or p.is_symlink():
+            p.unlink()
+        else:
+            continue
+        removed.append(name)
+    return removed
+
+
 def torch_threads(cfg: Config, obs_space: gym.spaces.Space, shares_machine: bool) -> int | None:
     """The torch intra-op thread count; ``None`` keeps torch's default.
 

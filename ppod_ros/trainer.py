@@ -38,7 +38,7 @@ from ppod_ros.core.config import (
     overrides_from_args,
     write_params_file,
 )
-from ppod_ros.experiment import Experiment, build
+from ppod_ros.experiment import Experiment, build, claim_run_dir
 
 
 class Trainer:
@@ -308,6 +308,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("config", help="config/*.yaml (the same file the ROS nodes load)")
     add_override_arguments(ap)
     ap.add_argument("--resume", action="store_true", help="continue from run_dir/checkpoint.pt")
+    ap.add_argument(
+        "--overwrite", action="store_true", help="replace the run run_dir holds (else a run_dir with a run is refused)"
+    )
     ap.add_argument("--seed", type=int, help="shortcut for --set seed=N")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar (log lines only)")
     args = ap.parse_args(argv)
@@ -318,6 +321,9 @@ def main(argv: list[str] | None = None) -> int:
         overrides.append("log.progress=false")
     try:
         cfg = load_config(args.config, overrides)
+        removed = claim_run_dir(cfg.run_dir, resume=args.resume, overwrite=args.overwrite)
+        if removed:
+            print(f"ppod train: --overwrite: removed {', '.join(removed)} from {cfg.run_dir}", file=sys.stderr)
         summary = train(cfg, resume=args.resume)
     except ConfigError as exc:
         print(f"ppod train: {exc}", file=sys.stderr)

@@ -430,11 +430,19 @@ def main(argv: list[str] | None = None) -> int:
         "--grace", type=float, default=10.0, help="seconds between SIGINT and SIGTERM when stopping (default 10)"
     )
     ap.add_argument("--no-color", action="store_true", help="no colours in the output")
+    ap.add_argument(
+        "--resume", action="store_true", help="continue the run in run_dir (ros.resume; the learner and replay node)"
+    )
+    ap.add_argument(
+        "--overwrite", action="store_true", help="replace the run run_dir holds (else a run_dir with a run is refused)"
+    )
     args = ap.parse_args(argv)
 
     from ppod_ros.core.config import ConfigError, load_config
 
     overrides = overrides_from_args(args)
+    if args.resume:
+        overrides.append("ros.resume=true")
     try:
         cfg = load_config(args.config, overrides)
         roles = parse_roles(args.nodes)
@@ -461,6 +469,17 @@ def main(argv: list[str] | None = None) -> int:
         except ConfigError as exc:
             print(f"ppod launch: {exc}", file=sys.stderr)
             return 2
+    if "replay" in roles or "learner" in roles:  # the machine that trains: not over an earlier run unasked
+        from ppod_ros.core.config import ConfigError
+        from ppod_ros.experiment import claim_run_dir
+
+        try:
+            removed = claim_run_dir(cfg.run_dir, resume=cfg.ros.resume, overwrite=args.overwrite)
+        except ConfigError as exc:
+            print(f"ppod launch: {exc}", file=sys.stderr)
+            return 2
+        if removed:
+            print(f"ppod launch: --overwrite: removed {', '.join(removed)} from {cfg.run_dir}", file=sys.stderr)
     if args.respawn:
         cfg = dataclasses.replace(cfg, ros=dataclasses.replace(cfg.ros, respawn=True))
     resumed = ""
