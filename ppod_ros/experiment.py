@@ -269,8 +269,9 @@ class Experiment:
             tune_allocator()
         self._torch_ready = True
 
-    def learner(self, num_slots: int, logger: Log | None = None) -> Learner:
-        """The policy, rollout storage and update; for GAIL with the discriminator's reward wired in."""
+    def learner(self, num_slots: int, logger: Log | None = None, policy_only: bool = False) -> Learner:
+        """The policy, rollout storage and update; for GAIL with the discriminator's reward wired in,
+        unless ``policy_only`` (a trained policy that only acts: no discriminator, no demonstrations)."""
         from ppod_ros.algo.learner import Learner
 
         self._torch()
@@ -286,7 +287,7 @@ class Experiment:
             logger=logger,
             update_threads=update_threads(cfg, self.obs_space),
         )
-        if self.algo.reward == "gail":
+        if self.algo.reward == "gail" and not policy_only:
             learner.reward_transform = self._gail_reward(learner)
         return learner
 

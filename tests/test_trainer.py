@@ -270,6 +270,10 @@ def test_gail_reward_is_what_ppo_optimises(tmp_path):
     np.testing.assert_allclose(r, seen["disc"], rtol=1e-5, atol=1e-6)
     assert r.std() > 0 and np.count_nonzero(r) == r.size
     assert np.isfinite(tr.learner.reward_transform.last_loss)
+    # the trained policy acts without the discriminator: evaluated with its demonstrations gone
+    from ppod_ros.tools.cli import main as cli
+
+    assert cli(["eval", str(tmp_path), "--episodes", "1", "--set", f"demo_dir={tmp_path / 'gone'}"]) == 0
 
 
 def test_bc_baseline_learns_from_the_demo(tmp_path):

@@ -142,7 +142,7 @@ def evaluate(
             f"{run_dir}: no config.yaml or launch_params.yaml (not a run folder of ppod train or launch?)"
         )
     exp = build(cfg, log=lambda text: None)
-    learner = exp.learner(1)
+    learner = exp.learner(1, policy_only=True)  # acting only: a GAIL run's demonstrations are not needed
     if weights is not None and not weights.is_file():
         raise ConfigError(f"--weights {weights}: no such file")
     state = exp.load_policy(learner, weights)

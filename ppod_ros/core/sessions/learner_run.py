@@ -76,7 +76,7 @@ class LearnerRun:
     def _policy(self, n: int, warn: Log) -> Learner | PolicyServer:
         cfg, exp = self.cfg, self.exp
         if not cfg.ros.train:
-            trained = exp.learner(1)
+            trained = exp.learner(1, policy_only=True)
             try:
                 weights = exp.load_policy(trained)["path"]
             except ConfigError as exc:
