@@ -27,6 +27,8 @@ holds each run's curve, ``OUT/summary.json`` per method ``final_success`` (a lis
 ``frames``, ``frames_to_0.5``, ``frames_to_0.9``, ``best_success``, and the replay share and the
 entropy over the last 20 updates, and ``OUT/success.png`` the mean/min/max success over seeds.
 Run it alone on the machine: the load average at the start and end of each run is recorded.
+Each run records the arena camera it was trained with (``runs/<method>_s<seed>/arena_camera.json``,
+``camera`` in ``<method>_s<seed>.json``); a run trained with another camera is not carried on.
 """
 
 from __future__ import annotations
@@ -67,6 +69,20 @@ def run_one(
         print(f"[{method} s{seed}] already at {frames} frames: kept as it is", flush=True)
         return json.loads(done.read_text())  # a sitting with no frames to go would report no episodes
     resume = (run_dir / "checkpoint.pt").exists()
+    from ppod_ros.envs.arena import CAMERA_VERSION
+
+    camera_file = run_dir / "arena_camera.json"  # the camera the run was trained with
+    if resume:
+        camera = json.loads(camera_file.read_text())["camera"] if camera_file.exists() else 1
+        if camera != CAMERA_VERSION:
+            raise SystemExit(
+                f"[{method} s{seed}] {run_dir} was trained with arena camera {camera}, this code renders camera "
+                f"{CAMERA_VERSION} (ppod_ros/envs/arena.py CAMERA_VERSION): carrying it on would mix the two; "
+                "start it again with another --out, or move the run away"
+            )
+    else:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        camera_file.write_text(json.dumps({"camera": CAMERA_VERSION}) + "\n")
     sets = [*METHODS[method], f"seed={seed}", f"log.checkpoint_every={every}", "log.progress=false", *extra]
     if snapshot_every > 0:
         sets.append(f"log.snapshot_every={snapshot_every}")
@@ -106,6 +122,7 @@ def run_one(
         # on over a resume; in runs begun before 2026-12-19 it restarted at each sitting)
         "train_time_s": history[-1].get("time") if history else None,
         "load_avg": {"start": load0, "end": load()},
+        "camera": CAMERA_VERSION,
         "command": " ".join(cmd),
         "history": [{k: h.get(k) for k in KEYS if k in h} for h in history],
     }

@@ -11,6 +11,7 @@ import pytest
 
 from ppod_ros.envs.arena import (
     ACTION_MEANINGS,
+    COLORS,
     TASKS,
     ArenaEnv,
     action_index,
@@ -237,6 +238,38 @@ def test_observation_shape_dtype_and_content():
         )
         r, g, b = (obs[..., k].astype(int) for k in range(3))
         assert ((g > 90) & (g > 3 * r) & (g > 3 * b)).sum() > 50
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("reduced", [False, True])
+def test_what_the_robot_presses_against_stays_in_view(reduced):
+    """Touching or pushing the box, the frame shows the box; against a wall, the wall (the eye once
+    sat in front of the body, inside whatever the front sank into, and the box vanished)."""
+    env = ArenaEnv("one_box_easy", reduced=reduced, resolution=32)
+    try:
+        sp = env.arena
+        (bx, by), ah = sp.box_candidates[0], sp.agent.half_length
+        r_over_b = COLORS["box"][0] / COLORS["box"][2]  # 2.4; floor 1.2, wall 0.9: shading keeps the ratio
+
+        def box_share(obs):
+            r, b = obs[..., 0].astype(float), obs[..., 2].astype(float)
+            return float(((r > 40) & (np.abs(r / np.maximum(b, 1.0) - r_over_b) < 0.5)).mean())
+
+        obs, _ = env.reset(seed=0, options={"agent": (bx - sp.box_half[0] - ah - 0.5, by, 0.0)})
+        assert box_share(obs) > 0.5  # the box ahead fills the view
+        obs, _ = env.reset(seed=0, options={"agent": (bx - sp.box_half[0] - ah, by, 0.0)})
+        assert box_share(obs) > 0.5  # touching it
+        for start in (0.3, 1.0, 2.0, 5.0):  # driven into it at different speeds: the front sinks in up to 0.13
+            obs, _ = env.reset(seed=0, options={"agent": (bx - sp.box_half[0] - ah - start, by, 0.0)})
+            for _ in range(12):
+                obs, _, _, _, info = env.step(FWD)
+                gap = (info["box_pos"][0][0] - sp.box_half[0]) - (info["agent_pos"][0] + ah)
+                assert gap > 0.5 or box_share(obs) > 0.5, (start, gap)  # close to it or pushing it
+        obs, _ = env.reset(seed=0, options={"agent": (ah + 0.02, by, math.pi)})
+        for _ in range(3):
+            obs, *_ = env.step(FWD)
+        assert obs.std() > 2  # the wall it drives into, not a blank frame
     finally:
         env.close()
 

@@ -48,6 +48,14 @@ def test_a_run_over_two_sittings_appends_its_curve_and_summarises(bench, tmp_pat
     assert len(summary["frames_to_0.5"]) == 1 and len(summary["replay_share_last_20_updates"]) == 1
     assert bench.main([*args, "--frames", "256"]) == 0  # nothing to go: kept as it is
     assert "already at 256 frames" in capsys.readouterr().out
+    # a run trained with another arena camera (one begun before the camera's fix) is not carried on
+    from ppod_ros.envs.arena import CAMERA_VERSION
+
+    camera = tmp_path / "runs" / "ppod_s0" / "arena_camera.json"
+    assert json.loads(camera.read_text()) == {"camera": CAMERA_VERSION} and run["camera"] == CAMERA_VERSION
+    camera.unlink()
+    with pytest.raises(SystemExit, match="trained with arena camera 1"):
+        bench.main([*args, "--frames", "320"])
 
 
 def test_frames_to_a_level_needs_a_full_window(bench):

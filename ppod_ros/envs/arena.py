@@ -162,6 +162,12 @@ class AgentParams:
     turn_rate: float = math.radians(240.0)  # rad / s
     max_accel: float = 60.0  # units / s^2, the controller's force limit / mass
     eye_height: float = 0.8  # fraction of the body height, from the bottom
+    # The eye sits inside the body, this fraction of half_length behind its front face: driven into
+    # a box or a wall the front sinks into it (up to about one physics step of motion, 0.13 in the
+    # mini at full speed), and an eye in front of the face (0.01 out, before) was then inside the box,
+    # which vanished from the frame while it was pushed (a wall left the frame blank). From
+    # inside, the body's own faces are not drawn.
+    eye_inset: float = 0.5
     pitch_deg: float = 0.0  # camera tilt (negative: looking down)
     fov_deg: float = 70.0  # vertical field of view
 
@@ -343,6 +349,11 @@ def arena_spec(task: str, reduced: bool = False, **overrides) -> ArenaSpec:
 
 # ----------------------------------------------------------------------------------------------
 # colours (RGBA)
+#: the first-person camera's version: 2 since 2026-12-22 (the eye inside the body, ``eye_inset``);
+#: 1 before (the eye 0.01 in front of the body: a pushed box vanished from the frame). A run
+#: trained on one must not be carried on with the other (``bench/arena_benchmark.py`` checks).
+CAMERA_VERSION = 2
+
 COLORS = {
     "floor": (0.62, 0.58, 0.52, 1.0),
     "floor_dark": (0.54, 0.50, 0.45, 1.0),
@@ -773,7 +784,8 @@ class ArenaEnv(gym.Env):
         yaw = _quat_yaw(orn)
         c, s = math.cos(yaw), math.sin(yaw)
         eye_z = pos[2] - ag.half_height + 2 * ag.half_height * ag.eye_height
-        eye = (pos[0] + c * (ag.half_length + 0.01), pos[1] + s * (ag.half_length + 0.01), eye_z)
+        ahead = ag.half_length * (1.0 - ag.eye_inset)
+        eye = (pos[0] + c * ahead, pos[1] + s * ahead, eye_z)
         pitch = math.radians(ag.pitch_deg)
         cp = math.cos(pitch)
         target = (eye[0] + c * cp, eye[1] + s * cp, eye[2] + math.sin(pitch))
