@@ -172,14 +172,14 @@ def test_camera_auto_shows_the_preview_live_and_image_raw_during_a_replay():
 def test_teleop_keys_map_like_demos_record_and_hold():
     tel = Teleop(rate_hz=10.0, max_hz=30.0, speed=0.5, turn=2.0)
     tel.drivable = {0}
-    assert tel.key(1, 0, "i") is None
+    assert tel.key(1, 0, "i", 0.0) is None
     assert tel.due(0.0) == [(0, 0.5, 0.0)]
     assert tel.due(0.05) == []  # unchanged and not yet due again
     assert tel.due(0.11) == [(0, 0.5, 0.0)]  # the held command, re-sent (the sim drops stale ones)
-    assert tel.key(1, 0, "m") is None
+    assert tel.key(1, 0, "m", 0.2) is None
     assert tel.due(0.2) == [(0, -0.5, -2.0)]  # teleop_twist_keyboard: m is back with a negative turn
-    assert "not drivable" in tel.key(1, 5, "i")  # an unknown slot
-    assert "not bound" in tel.key(1, 0, "z") and "not bound" in tel.key(1, 0, "ii")
+    assert "not drivable" in tel.key(1, 5, "i", 0.2)  # an unknown slot
+    assert "not bound" in tel.key(1, 0, "z", 0.2) and "not bound" in tel.key(1, 0, "ii", 0.2)
     assert tel.keys_rejected == 3
 
 
@@ -189,7 +189,7 @@ def test_teleop_flood_is_rate_limited_and_a_closed_page_stops_the_robot():
     published = []
     now = 0.0
     for i in range(20000):  # a flood of key events over one second, polled at 100 Hz
-        tel.key(1, i % 2, "ij"[i % 2])
+        tel.key(1, i % 2, "ij"[i % 2], now)
         if i % 200 == 0:
             published += tel.due(now)
             now += 0.01
@@ -197,7 +197,7 @@ def test_teleop_flood_is_rate_limited_and_a_closed_page_stops_the_robot():
     assert tel.driver(0) == 1
     tel.release(1)
     assert tel.driver(0) is None
-    stops = tel.due(now + 1.0)
+    stops = tel.due(now + 0.5)
     assert sorted(stops) == [(0, 0.0, 0.0), (1, 0.0, 0.0)]
     assert tel.due(now + 5.0) == []  # one stop, then silence until a new key
 
@@ -205,7 +205,7 @@ def test_teleop_flood_is_rate_limited_and_a_closed_page_stops_the_robot():
 def test_teleop_forgets_the_command_of_a_slot_whose_simulator_went_away():
     tel = Teleop()
     tel.set_drivable({0})
-    assert tel.key(1, 0, "i") is None and tel.due(0.0) == [(0, 1.0, 0.0)]
+    assert tel.key(1, 0, "i", 0.0) is None and tel.due(0.0) == [(0, 1.0, 0.0)]
     tel.set_drivable(set())  # the simulator stopped
     tel.set_drivable({0})  # ...and a new one came back
     assert tel.due(1.0) == [] and tel.driver(0) is None
@@ -214,9 +214,40 @@ def test_teleop_forgets_the_command_of_a_slot_whose_simulator_went_away():
 def test_teleop_twist_is_clipped_and_checked():
     tel = Teleop(speed=1.0, turn=1.0)
     tel.drivable = {2}
-    assert tel.twist(7, 2, 5.0, -3.0) is None and tel.due(0.0) == [(2, 1.0, -1.0)]
-    assert tel.twist(7, 2, float("nan"), 0.0) == "a twist must be finite"
-    assert "not drivable" in tel.twist(7, 3, 0.1, 0.1)
+    assert tel.twist(7, 2, 5.0, -3.0, 0.0) is None and tel.due(0.0) == [(2, 1.0, -1.0)]
+    assert tel.twist(7, 2, float("nan"), 0.0, 0.0) == "a twist must be finite"
+    assert "not drivable" in tel.twist(7, 3, 0.1, 0.1, 0.0)
+
+
+def test_a_held_command_stops_when_its_page_or_foxglove_client_falls_silent():
+    """A connection that dies without a close, or Foxglove's Teleop panel whose button was let go
+    (it stops publishing, sends no zero twist): the robot stops within hold_timeout."""
+    tel = Teleop(rate_hz=10.0, hold_timeout=1.5)
+    tel.drivable = {0, 1}
+    assert tel.key(1, 0, "i", 0.0) is None and tel.twist(9, 1, 0.5, 0.0, 0.0) is None
+    assert sorted(tel.due(0.0)) == [(0, 1.0, 0.0), (1, 0.5, 0.0)]
+    for t in np.arange(0.25, 3.0, 0.25):  # page 1 keeps its heartbeat; client 9 went quiet at 0
+        tel.heard(1, float(t))
+        tel.due(float(t))
+        if t <= 1.5:
+            assert tel.driver(1) == 9
+        else:
+            assert tel.driver(1) is None
+    assert tel.driver(0) == 1 and tel.due(3.1) == [(0, 1.0, 0.0)]  # still heard: it still drives
+    assert tel.due(4.7) == [(0, 0.0, 0.0)] and tel.driver(0) is None  # silent since 2.75: one stop
+    assert tel.due(6.0) == []
+    with pytest.raises(ValueError, match="rates must be > 0"):
+        Teleop(rate_hz=0.0)
+
+
+def test_the_pages_heartbeat_keeps_a_command_and_silence_stops_it():
+    m = ViewModel()
+    m.teleop.drivable = {0}
+    assert m.command(1, {"type": "key", "slot": 0, "key": "i"}, 0.0) is None
+    for t in (0.5, 1.0, 1.5, 2.0):
+        assert m.command(1, {"type": "alive"}, t) is None
+    assert m.tick(2.2) == [(0, 1.0, 0.0)] and m.teleop.driver(0) == 1
+    assert m.tick(3.6) == [(0, 0.0, 0.0)] and m.teleop.driver(0) is None  # 1.6 s without a word
 
 
 def test_model_commands_never_raise_on_bad_input():
@@ -366,6 +397,15 @@ def test_capture_from_the_model_suspends_the_teleop_of_its_slot(tmp_path):
     assert m.command(1, {"type": "release"}, 1.1) is None  # the capturing page closed: the robot stops
     m.tick(1.2)
     assert port.twists[-1] == (0.0, 0.0) and ctl.state == RUNNING
+    # a capturing page that falls silent (a connection lost without a close) stops the robot too
+    assert m.command(1, {"type": "key", "slot": 0, "key": "i"}, 1.3) is None
+    m.tick(1.4)
+    assert port.twists[-1] == (1.0, 0.0)
+    m.command(1, {"type": "alive"}, 2.5)
+    m.tick(3.9)
+    assert port.twists[-1] == (1.0, 0.0)  # heard 1.4 s ago: still driving
+    m.tick(4.1)
+    assert port.twists[-1] == (0.0, 0.0) and ctl.state == RUNNING  # 1.6 s of silence: a stop
 
 
 # -- the page's assets ------------------------------------------------------------------------------------

@@ -91,7 +91,8 @@ class FoxgloveBridge:
             self.rejected += 1
             return
         with self.model.lock:
-            if self.model.teleop.twist(FOXGLOVE_CLIENT_BASE + client.id, int(m.group(1)), lin, ang) is not None:
+            cid = FOXGLOVE_CLIENT_BASE + client.id
+            if self.model.teleop.twist(cid, int(m.group(1)), lin, ang, time.monotonic()) is not None:
                 self.rejected += 1
 
     # -- publishing (the view's main thread) ------------------------------------------------------------

@@ -346,6 +346,11 @@ class StackStatus:
 
 
 # --- tele-op --------------------------------------------------------------------------------------------
+#: s without a word from the driving page (its heartbeat comes every ``view.js`` ALIVE_MS, 250 ms)
+#: or Foxglove client before its held command stops (see :class:`Teleop`)
+HOLD_TIMEOUT = 1.5
+
+
 @dataclass
 class _Drive:
     client: int
@@ -354,6 +359,7 @@ class _Drive:
     last_pub: float = -math.inf
     published: tuple[float, float] | None = None
     released: bool = False
+    heard: float = -math.inf  # when the driving page (or Foxglove client) last sent anything
 
 
 class Teleop:
@@ -365,10 +371,24 @@ class Teleop:
     :meth:`due` is what the node publishes: a new command at once (but at most ``max_hz`` per slot:
     a flood of keys collapses into the latest), the held one every ``1 / rate_hz`` s (the simulator
     drops a ``cmd_vel`` older than ``ros.cmd_vel_timeout``), and one stop when its page goes away
-    (:meth:`release`). One page drives a slot at a time: the last one that pressed a key."""
+    (:meth:`release`) or falls silent for ``hold_timeout`` s (:meth:`heard`: the page sends a
+    heartbeat while it is open, Foxglove's Teleop panel re-sends its twist while a button is held
+    and nothing on release). So a connection that dies without a close (a dropped ssh tunnel or
+    Wi-Fi) or a released panel button stops the robot within ``hold_timeout``, not when the socket
+    times out. One page drives a slot at a time: the last one that pressed a key."""
 
-    def __init__(self, rate_hz: float = 10.0, max_hz: float = 30.0, speed: float = 1.0, turn: float = 1.0):
+    def __init__(
+        self,
+        rate_hz: float = 10.0,
+        max_hz: float = 30.0,
+        speed: float = 1.0,
+        turn: float = 1.0,
+        hold_timeout: float = HOLD_TIMEOUT,
+    ):
+        if rate_hz <= 0 or max_hz <= 0:
+            raise ValueError(f"tele-op rates must be > 0 (rate {rate_hz}, max {max_hz})")
         self.hold_dt = 1.0 / rate_hz
+        self.hold_timeout = float(hold_timeout)
         self.min_dt = 1.0 / max_hz
         self.speed, self.turn = float(speed), float(turn)
         self.drivable: set[int] = set()
@@ -384,8 +404,14 @@ class Teleop:
         for slot in [k for k in self.drives if k not in self.drivable]:
             del self.drives[slot]
 
-    def key(self, client: int, slot: int, key: str) -> str | None:
-        """A key press from page ``client``; None if accepted, else why not."""
+    def heard(self, client: int, now: float) -> None:
+        """Page (or Foxglove client) ``client`` sent something at ``now``: its held commands go on."""
+        for d in self.drives.values():
+            if d.client == client:
+                d.heard = max(d.heard, now)
+
+    def key(self, client: int, slot: int, key: str, now: float) -> str | None:
+        """A key press from page ``client`` at ``now``; None if accepted, else why not."""
         self.keys_in += 1
         if slot not in self.drivable:
             self.keys_rejected += 1
@@ -397,10 +423,10 @@ class Teleop:
         d = self.drives.get(slot)
         if d is None or d.client != client:
             d = self.drives[slot] = _Drive(client, last_pub=d.last_pub if d else -math.inf)
-        d.linear, d.angular, d.released = tw[0], tw[1], False
+        d.linear, d.angular, d.released, d.heard = tw[0], tw[1], False, now
         return None
 
-    def twist(self, client: int, slot: int, linear: float, angular: float) -> str | None:
+    def twist(self, client: int, slot: int, linear: float, angular: float, now: float) -> str | None:
         """A velocity command (Foxglove's Teleop panel) instead of a key: same rules, values clipped
         to ``[-speed, speed]`` and ``[-turn, turn]``."""
         self.keys_in += 1
@@ -416,7 +442,7 @@ class Teleop:
             d = self.drives[slot] = _Drive(client, last_pub=d.last_pub if d else -math.inf)
         d.linear = min(max(lin, -self.speed), self.speed)
         d.angular = min(max(ang, -self.turn), self.turn)
-        d.released = False
+        d.released, d.heard = False, now
         return None
 
     def release(self, client: int) -> None:
@@ -435,6 +461,8 @@ class Teleop:
         for slot, d in list(self.drives.items()):
             if slot in self.suspended:
                 continue
+            if not d.released and now - d.heard > self.hold_timeout:  # its page fell silent: one stop
+                d.linear, d.angular, d.released = 0.0, 0.0, True
             cmd = (d.linear, d.angular)
             since = now - d.last_pub
             if (cmd != d.published and since >= self.min_dt) or since >= self.hold_dt:
@@ -688,6 +716,7 @@ class ViewModel:
         self.capture = capture or CaptureController(None, None, "")
         self.graph = Graph()
         self.capture_client: int | None = None  # the page that started the running capture
+        self._capture_heard = -math.inf  # when that page last sent anything
         self.camera = CameraChoice(lambda: self.status.badges)
         self.info = dict(info or {})
         self.bad_commands = 0
@@ -700,9 +729,14 @@ class ViewModel:
             return {"type": "error", "text": "a command is a JSON object"}
         kind = msg.get("type")
         with self.lock:
+            self.teleop.heard(client, now)  # any message: the page is there
+            if client == self.capture_client:
+                self._capture_heard = now
             try:
+                if kind == "alive":
+                    return None  # the page's heartbeat
                 if kind == "key":
-                    return self._key(client, msg)
+                    return self._key(client, msg, now)
                 if kind == "release":
                     self.teleop.release(client)
                     if self.capture_client == client:
@@ -723,12 +757,12 @@ class ViewModel:
         self.bad_commands += 1
         return {"type": "error", "text": f"unknown command {str(kind)[:40]!r}"}
 
-    def _key(self, client: int, msg: dict) -> dict | None:
+    def _key(self, client: int, msg: dict, now: float) -> dict | None:
         slot, key = int(msg["slot"]), msg["key"]
         if self.capture.state == RUNNING and self.capture.slot == slot:
             self.capture.key(key)
             return None
-        why = self.teleop.key(client, slot, key)
+        why = self.teleop.key(client, slot, key, now)
         return None if why is None else {"type": "error", "text": why}
 
     def _capture(self, client: int, msg: dict, now: float) -> dict | None:
@@ -743,7 +777,7 @@ class ViewModel:
             if why is None:  # the held command moves into the capture session; after it, a new key
                 self.teleop.suspended = {slot}
                 self.teleop.drives.pop(slot, None)
-                self.capture_client = client
+                self.capture_client, self._capture_heard = client, now
         elif action == "stop":
             why = self.capture.stop()
         elif action == "keep":
@@ -757,6 +791,8 @@ class ViewModel:
     def tick(self, now: float) -> list[tuple[int, float, float]]:
         """The node's periodic call: runs the capture, returns the twists to publish."""
         with self.lock:
+            if self.capture.state == RUNNING and now - self._capture_heard > self.teleop.hold_timeout:
+                self.capture.hold_stop()  # the page that drives it fell silent: the robot stops
             self.capture.tick(now)
             if self.capture.state != RUNNING:
                 self.teleop.suspended = set()

@@ -45,6 +45,11 @@
   function send(obj) {
     if (ws && ws.readyState === WebSocket.OPEN) ws.send(JSON.stringify(obj));
   }
+  // The heartbeat: a held tele-op command stops when the server has not heard from this page for
+  // HOLD_TIMEOUT (1.5 s, ppod_ros/tools/view/model.py), so a connection that dies without a close
+  // stops the robot. A hidden page sends none (it released its slots when it was hidden).
+  const ALIVE_MS = 250;
+  setInterval(() => { if (!document.hidden) send({ type: "alive" }); }, ALIVE_MS);
   function say(text) { $("message").textContent = text; }
   const shown = new WeakMap(); // element -> the text / html / attribute values last written
   function setText(el, text) {
