@@ -436,3 +436,13 @@ def test_cli_help(argv, capsys):
     with pytest.raises(SystemExit) as e:
         main(["view", *argv])
     assert e.value.code == 0 and "--foxglove" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "argv, said",
+    [(["--rate", "0"], "--rate must be > 0"), (["--set", "seed=3"], "--set changes the config: it needs --config")],
+)
+def test_cli_refuses_options_it_cannot_use(argv, said, capsys):
+    from ppod_ros.tools.view.app import main
+
+    assert main(argv) == 2 and said in capsys.readouterr().err

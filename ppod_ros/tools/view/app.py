@@ -125,6 +125,12 @@ def bounded_stop(grace: float = STOP_GRACE_S) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
+    if args.rate <= 0:
+        print(f"ppod view: --rate must be > 0, got {args.rate:g}", file=sys.stderr)
+        return 2
+    if args.overrides and not args.config:
+        print("ppod view: --set changes the config: it needs --config", file=sys.stderr)
+        return 2
     cfg = None
     if args.config:
         from ppod_ros.core.config import ConfigError, load_config
