@@ -122,3 +122,37 @@ def test_bad_use_is_answered_and_harmless(served):
 
     _run(go())
     assert model.teleop.keys_in == 3001  # every key reached the gate (its rate limit: test_view_model.py)
+
+
+def test_requests_from_another_site_are_refused():
+    """A page of another site open in the same browser cannot drive the robot: a WebSocket with a
+    foreign Origin, or a request for a foreign Host name (DNS rebinding), is refused."""
+    from ppod_ros.tools.view.web import refusal
+
+    assert refusal("127.0.0.1", "127.0.0.1:8080", None) is None  # a non-browser client
+    assert refusal("127.0.0.1", "localhost:8080", "http://localhost:8080") is None  # our own page
+    assert refusal("127.0.0.1", "[::1]:8080", "http://[::1]:8080") is None
+    assert "Origin" in refusal("127.0.0.1", "127.0.0.1:8080", "http://evil.example")
+    assert "Origin" in refusal("127.0.0.1", "127.0.0.1:8080", "null")  # a sandboxed or file:// page
+    assert "Host" in refusal("127.0.0.1", "evil.example:8080", "http://evil.example:8080")  # rebinding
+    assert "Host" in refusal("127.0.0.1", None, None)
+    assert refusal("0.0.0.0", "robot-lab:8080", "http://robot-lab:8080") is None  # --host asked for it
+    assert "Origin" in refusal("0.0.0.0", "robot-lab:8080", "http://evil.example")
+
+
+def test_a_foreign_origin_gets_403_and_drives_nothing(served):
+    model, server = served
+    url = f"http://127.0.0.1:{server.port}"
+
+    async def go():
+        async with aiohttp.ClientSession() as s:
+            with pytest.raises(aiohttp.WSServerHandshakeError) as e:
+                await s.ws_connect(url + "/ws", headers={"Origin": "http://evil.example"})
+            assert e.value.status == 403
+            async with s.get(url + "/", headers={"Host": "evil.example"}) as r:
+                assert r.status == 403
+            async with s.ws_connect(url + "/ws", headers={"Origin": url}) as ws:  # the page itself
+                assert json.loads((await ws.receive()).data)["type"] == "hello"
+
+    _run(go())
+    assert server.refused == 2 and model.teleop.keys_in == 0

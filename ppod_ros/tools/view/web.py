@@ -9,9 +9,11 @@
   ``frame_period`` s: a 15-byte header ``<B H I i I`` (kind 1, slot, frame seq, episode uid, t),
   then the JPEG. A slow page simply gets fewer frames: each send is awaited before the next.
 
-The page sends JSON commands (:meth:`ViewModel.command`). A closed tab releases its tele-op slots
-(one stop on ``cmd_vel``); malformed, oversized or unknown input is answered with an error (at most
-``MAX_ANSWERS`` waiting per page, the rest dropped) and never reaches ROS.
+Requests from elsewhere than this server's own pages are refused (:func:`refusal`: the ``Host``
+and ``Origin`` checks). The page sends JSON commands (:meth:`ViewModel.command`). A closed tab
+releases its tele-op slots (one stop on ``cmd_vel``); malformed, oversized or unknown input is
+answered with an error (at most ``MAX_ANSWERS`` waiting per page, the rest dropped) and never
+reaches ROS.
 """
 
 from __future__ import annotations
@@ -35,6 +37,39 @@ MAX_MESSAGE = 16 * 1024  # bytes of one command from the page
 MAX_ANSWERS = 16  # error/ok answers waiting per page; more are dropped (a flood of bad input)
 
 
+LOOPBACK_NAMES = {"127.0.0.1", "localhost", "::1"}
+
+
+def refusal(bound_host: str, host_header: str | None, origin: str | None) -> str | None:
+    """Why a request is refused (403), or None. The robot is driven through this server, so a page
+    of another site open in the same browser must not reach it:
+
+    * bound to the loopback (the default), the ``Host`` header must name the loopback: a page
+      whose own name was re-bound to 127.0.0.1 (DNS rebinding) sends its own name;
+    * a WebSocket opened by a browser carries ``Origin``: it must be this server's own origin
+      (scheme-less ``host:port`` equal to ``Host``), as pages served from here have. Clients that
+      are not browsers send no ``Origin`` and are let in, as on any local port.
+    """
+    from urllib.parse import urlsplit
+
+    def name(netloc: str) -> str:
+        try:
+            return (urlsplit("//" + netloc).hostname or "").lower()
+        except ValueError:
+            return ""
+
+    if bound_host.lower().strip("[]") in LOOPBACK_NAMES and name(host_header or "") not in LOOPBACK_NAMES:
+        return f"Host {str(host_header)[:80]!r} is not this machine's loopback: refused (ppod view serves 127.0.0.1)"
+    if origin is not None:
+        try:
+            netloc = urlsplit(origin).netloc.lower()
+        except ValueError:
+            netloc = ""
+        if not netloc or netloc != (host_header or "").lower():
+            return f"Origin {origin[:80]!r} is not this page's: refused (another site cannot drive the robot)"
+    return None
+
+
 class WebServer:
     """Serves the page for ``model`` on ``host:port`` (0: a free port; :attr:`port` is the one bound)."""
 
@@ -51,6 +86,7 @@ class WebServer:
         self.state_period, self.frame_period = float(state_period), float(frame_period)
         self._sockets: set[web.WebSocketResponse] = set()  # the open pages, closed first at a stop
         self.frames_sent = 0
+        self.refused = 0  # requests refused by :func:`refusal`
         self._ids = itertools.count(1)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
@@ -89,7 +125,7 @@ class WebServer:
 
     async def _serve(self) -> None:
         self._stop = asyncio.Event()
-        app = web.Application(client_max_size=MAX_MESSAGE)
+        app = web.Application(client_max_size=MAX_MESSAGE, middlewares=[self._guard])
         app.router.add_get("/", self._index)
         app.router.add_get("/ws", self._ws)
         app.router.add_static("/static/", STATIC_DIR, follow_symlinks=False)
@@ -110,6 +146,14 @@ class WebServer:
             await runner.cleanup()
 
     # -- handlers -----------------------------------------------------------------------------------
+    @web.middleware
+    async def _guard(self, request: web.Request, handler):
+        why = refusal(self.host, request.headers.get("Host"), request.headers.get("Origin"))
+        if why is not None:
+            self.refused += 1
+            return web.Response(status=403, text=why + "\n")
+        return await handler(request)
+
     async def _index(self, request: web.Request) -> web.StreamResponse:
         return web.FileResponse(STATIC_DIR / "index.html", headers={"Cache-Control": "no-store"})
 
