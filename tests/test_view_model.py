@@ -355,6 +355,38 @@ def test_capture_keep_writes_a_valid_bag_and_never_overwrites(tmp_path):
     assert ctl.kept == [out / "demo_001.mcap"]
 
 
+def test_capture_refuses_an_out_that_cannot_take_bags_before_driving(tmp_path):
+    (tmp_path / "afile").write_text("x")
+    runners = []
+    ctl = CaptureController(tmp_path / "afile", lambda *a: runners.append(a), "toy", timeout=30.0)
+    why = ctl.start(0, 0.0)
+    assert why is not None and "cannot write demonstrations" in why and ctl.state == IDLE and not runners
+
+
+def test_keep_copies_where_the_filesystem_has_no_hard_links(tmp_path, monkeypatch):
+    ctl, runners = _controller(tmp_path)
+    _record(ctl, runners, uid=21, length=4, ret=1.0)
+    staged = ctl.staged
+    data = staged.read_bytes()
+
+    def no_links(src, dst):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr("ppod_ros.tools.view.model.os.link", no_links)
+    assert ctl.keep() is None and ctl.kept == [tmp_path / "demos" / "demo_000.mcap"]
+    assert ctl.kept[0].read_bytes() == data and not staged.exists()
+    m = ViewModel(capture=ctl)  # and through the page: an answer, not an exception
+    _record(ctl, runners, uid=22, length=4, ret=1.0, now=5.0)
+
+    def disk_full(*_):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr("ppod_ros.tools.view.model.shutil.copyfileobj", disk_full)
+    ans = m.command(1, {"type": "capture", "action": "keep"}, 6.0)
+    assert ans["type"] == "error" and "No space left" in ans["text"] and ctl.state == REVIEW
+    assert sorted(p.name for p in (tmp_path / "demos").glob("*.mcap")) == ["demo_000.mcap"]  # no partial copy
+
+
 def test_capture_discard_and_stop(tmp_path):
     ctl, runners = _controller(tmp_path)
     _record(ctl, runners, uid=12, length=3, ret=0.0)  # a failure is reviewed too

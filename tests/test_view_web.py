@@ -86,17 +86,18 @@ def test_bad_use_is_answered_and_harmless(served):
         async with aiohttp.ClientSession() as s:
             async with s.ws_connect(f"http://127.0.0.1:{server.port}/ws") as ws:
                 await ws.send_str("{not json")
+                await ws.send_str("[" * 16000)  # nested too deep for json: an error, not a dropped page
                 await ws.send_bytes(b"\x00\x01")
                 await ws.send_str(json.dumps({"type": "key", "slot": 42, "key": "i"}))
                 for _ in range(3000):  # a flood of keys
                     await ws.send_str('{"type": "key", "slot": 0, "key": "i"}')
                 errors = []
                 deadline = time.monotonic() + 5
-                while time.monotonic() < deadline and len(errors) < 3:
+                while time.monotonic() < deadline and len(errors) < 4:
                     m = await ws.receive(timeout=5)
                     if m.type == aiohttp.WSMsgType.TEXT and json.loads(m.data)["type"] == "error":
                         errors.append(json.loads(m.data)["text"])
-                assert any("JSON object" in e for e in errors) and any("JSON text" in e for e in errors)
+                assert sum("JSON object" in e for e in errors) == 2 and any("JSON text" in e for e in errors)
                 assert any("slot 42 is not drivable" in e for e in errors)
                 deadline = time.monotonic() + 5
                 while model.teleop.keys_in < 3001 and time.monotonic() < deadline:

@@ -26,6 +26,7 @@ import io
 import json
 import math
 import os
+import shutil
 import threading
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -345,6 +346,27 @@ class StackStatus:
         }
 
 
+def _place_exclusively(src: Path, dest: Path) -> None:
+    """``src`` also at ``dest``, never over an existing file (``FileExistsError``): a hard link, or
+    where the filesystem has none (SMB, vboxsf, exFAT) an exclusive copy, removed if it fails."""
+    try:
+        os.link(src, dest)
+        return
+    except FileExistsError:
+        raise
+    except OSError:
+        pass
+    with open(src, "rb") as fin, open(dest, "xb") as fout:
+        try:
+            shutil.copyfileobj(fin, fout)
+            fout.flush()
+            os.fsync(fout.fileno())
+        except BaseException:
+            fout.close()
+            dest.unlink(missing_ok=True)
+            raise
+
+
 # --- tele-op --------------------------------------------------------------------------------------------
 #: s without a word from the driving page (its heartbeat comes every ``view.js`` ALIVE_MS, 250 ms)
 #: or Foxglove client before its held command stops (see :class:`Teleop`)
@@ -573,6 +595,10 @@ class CaptureController:
             meta=self.meta,
         )
         try:
+            writer.prepare()  # before the episode is driven: it must not be lost at its end
+        except OSError as exc:
+            return f"cannot write demonstrations to {self.out_dir}: {exc}"
+        try:
             self.runner = self.factory(writer, int(slot), self._drain_keys)
         except Exception as exc:  # noqa: BLE001 - reported to the page, the view goes on
             return f"cannot start a capture on slot {slot}: {exc}"
@@ -638,9 +664,11 @@ class CaptureController:
         while True:
             dest = names.next_path()
             try:
-                os.link(self.staged, dest)  # fails if dest exists: never overwrites
+                _place_exclusively(self.staged, dest)
             except FileExistsError:
                 continue
+            except OSError as exc:
+                return f"cannot keep the episode in {self.out_dir}: {exc} (it stays in review)"
             break
         self.staged.unlink()
         self.kept.append(dest)

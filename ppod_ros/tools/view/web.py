@@ -169,7 +169,7 @@ class WebServer:
                 if m.type == WSMsgType.TEXT:
                     try:
                         cmd = json.loads(m.data)
-                    except ValueError:
+                    except (ValueError, RecursionError):  # RecursionError: '[' nested 16,000 deep
                         cmd = None
                     answer = self.model.command(client, cmd, time.monotonic())
                 elif m.type == WSMsgType.BINARY:
