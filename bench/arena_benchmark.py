@@ -27,7 +27,7 @@ holds each run's curve, ``OUT/summary.json`` per method ``final_success`` (a lis
 ``frames``, ``frames_to_0.5``, ``frames_to_0.9``, ``best_success``, and the replay share and the
 entropy over the last 20 updates, and ``OUT/success.png`` the mean/min/max success over seeds.
 Run it alone on the machine: the load average at the start and end of each run is recorded.
-Each run records the arena camera it was trained with (``runs/<method>_s<seed>/arena_camera.json``,
+Each run records the arena camera it was trained with (``runs/<method>_s<seed>.camera.json``,
 ``camera`` in ``<method>_s<seed>.json``); a run trained with another camera is not carried on.
 """
 
@@ -71,7 +71,7 @@ def run_one(
     resume = (run_dir / "checkpoint.pt").exists()
     from ppod_ros.envs.arena import CAMERA_VERSION
 
-    camera_file = run_dir / "arena_camera.json"  # the camera the run was trained with
+    camera_file = out / "runs" / f"{method}_s{seed}.camera.json"  # the camera the run was trained with
     if resume:
         camera = json.loads(camera_file.read_text())["camera"] if camera_file.exists() else 1
         if camera != CAMERA_VERSION:
@@ -81,7 +81,7 @@ def run_one(
                 "start it again with another --out, or move the run away"
             )
     else:
-        run_dir.mkdir(parents=True, exist_ok=True)
+        camera_file.parent.mkdir(parents=True, exist_ok=True)
         camera_file.write_text(json.dumps({"camera": CAMERA_VERSION}) + "\n")
     sets = [*METHODS[method], f"seed={seed}", f"log.checkpoint_every={every}", "log.progress=false", *extra]
     if snapshot_every > 0:

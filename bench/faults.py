@@ -65,7 +65,7 @@ class Stack:
     def __init__(self, config: str, sets: list[str], domain: int, run_dir: Path, log: Path):
         cmd = [
             sys.executable, "-m", "ppod_ros.tools.cli", "launch", str(REPO / config),
-            "--domain-id", str(domain), "--run-dir", str(run_dir), "--no-color", "--respawn",
+            "--domain-id", str(domain), "--run-dir", str(run_dir), "--no-color", "--respawn", "--overwrite",
             "--frames", str(10**9),
             *(a for s in ["ros.respawn_delay=0.5", "ros.diagnostics_period=0.2", "log.tensorboard=false", *sets]
               for a in ("--set", s)),

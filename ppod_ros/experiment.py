@@ -69,10 +69,14 @@ RUN_MARKERS = (CHECKPOINT_NAME, "replay/index.json", "summary.json", "bc_model.p
 def claim_run_dir(run_dir, *, resume: bool, overwrite: bool, resume_flag: str = "--resume") -> list[str]:
     """Make ``run_dir`` this run's before anything is written there. A folder holding an earlier run
     (:data:`RUN_MARKERS`) is refused (``ConfigError`` saying the ways on) unless the run resumes it or
-    ``overwrite`` asks to replace it: then that run's outputs (:data:`RUN_OUTPUTS`, nothing else) are
-    removed. Returns the names removed."""
+    ``overwrite`` asks to replace it. Replacing removes that run's outputs (:data:`RUN_OUTPUTS`, and
+    the ``.<name>.tmp`` files of an interrupted atomic write), and only in a folder that holds
+    nothing else: ``--run-dir ~`` with ``--overwrite`` is refused, not emptied of ``logs/``. Returns
+    the names removed."""
     import shutil
 
+    if resume and overwrite:
+        raise ConfigError(f"{resume_flag} continues the run in run_dir and --overwrite replaces it: choose one")
     run_dir = Path(run_dir)
     found = [m for m in RUN_MARKERS if (run_dir / m).exists()]
     if not found or resume:
@@ -82,16 +86,21 @@ def claim_run_dir(run_dir, *, resume: bool, overwrite: bool, resume_flag: str = 
             f"run_dir {run_dir} holds a run already ({', '.join(found)}): {resume_flag} continues it, "
             f"--overwrite replaces it, --set run_dir=DIR starts another beside it"
         )
+    temps = {f".{name}.tmp" for name in RUN_OUTPUTS}
+    others = sorted(p.name for p in run_dir.iterdir() if p.name not in RUN_OUTPUTS and p.name not in temps)
+    if others:
+        raise ConfigError(
+            f"run_dir {run_dir} holds more than a run ({', '.join(others[:5])}"
+            f"{' ...' if len(others) > 5 else ''}): --overwrite removes only a folder's run; "
+            "remove the run by hand, or --set run_dir=DIR for a new folder"
+        )
     removed = []
-    for name in RUN_OUTPUTS:
-        p = run_dir / name
+    for p in sorted(run_dir.iterdir()):
         if p.is_dir() and not p.is_symlink():
             shutil.rmtree(p)
-        elif p.exists() or p.is_symlink():
-            p.unlink()
         else:
-            continue
-        removed.append(name)
+            p.unlink()
+        removed.append(p.name)
     return removed
 
 

@@ -307,8 +307,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("config", help="config/*.yaml (the same file the ROS nodes load)")
     add_override_arguments(ap)
-    ap.add_argument("--resume", action="store_true", help="continue from run_dir/checkpoint.pt")
-    ap.add_argument(
+    again = ap.add_mutually_exclusive_group()
+    again.add_argument("--resume", action="store_true", help="continue from run_dir/checkpoint.pt")
+    again.add_argument(
         "--overwrite", action="store_true", help="replace the run run_dir holds (else a run_dir with a run is refused)"
     )
     ap.add_argument("--seed", type=int, help="shortcut for --set seed=N")

@@ -51,7 +51,7 @@ def test_a_run_over_two_sittings_appends_its_curve_and_summarises(bench, tmp_pat
     # a run trained with another arena camera (one begun before the camera's fix) is not carried on
     from ppod_ros.envs.arena import CAMERA_VERSION
 
-    camera = tmp_path / "runs" / "ppod_s0" / "arena_camera.json"
+    camera = tmp_path / "runs" / "ppod_s0.camera.json"
     assert json.loads(camera.read_text()) == {"camera": CAMERA_VERSION} and run["camera"] == CAMERA_VERSION
     camera.unlink()
     with pytest.raises(SystemExit, match="trained with arena camera 1"):

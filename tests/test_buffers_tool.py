@@ -70,7 +70,8 @@ def test_table_orders_dv_by_priority_and_gives_the_sampling_chances(tmp_path, ca
     assert [r["p_next"] for r in dr] == pytest.approx([0.13, 0.13])
     assert sum(r["p_next"] for r in dv) == pytest.approx(0.24)
     assert out["partial"] is False
-    assert dr[1]["max_value"] == pytest.approx(0.95) and dr[1]["t_max_value"] == 3
+    # the success ends in a terminal state: its V(s_T) = 0.95 is left out, as in the priorities
+    assert dr[1]["max_value"] == pytest.approx(0.8) and dr[1]["t_max_value"] == 2
     assert out["stats"]["dr_size"] == 2 and out["stats"]["dv_size"] == 4
     # read only: the replay folder is as it was
     assert sorted((p.name, p.stat().st_mtime_ns) for p in (run / "replay").rglob("*")) == before

@@ -51,7 +51,8 @@ def test_a_terminal_that_goes_away_does_not_stop_the_stack_from_stopping_in_orde
         def write(self, s):
             raise BrokenPipeError(32, "Broken pipe")
 
-    lines = "".join(f"print('line {i}', flush=True)\n" for i in range(50))
+    lines = "import time\ntime.sleep(1.0)\n"  # the sleeper says 'up' before the stack stops
+    lines += "".join(f"print('line {i}', flush=True)\n" for i in range(50))
     code = launch.Launcher(
         [spec("sim_node", SLEEPER), spec("learner_node", lines)],
         tmp_path / "params.yaml",

@@ -23,13 +23,26 @@ def test_claim_refuses_a_folder_holding_a_run_unless_resumed_or_overwritten(tmp_
     (tmp_path / "checkpoint.pt").write_bytes(b"ck")
     (tmp_path / "replay").mkdir()
     (tmp_path / "replay" / "index.json").write_text("{}")
-    (tmp_path / "my_notes.txt").write_text("mine")
     with pytest.raises(ConfigError, match=r"holds a run already \(checkpoint.pt, replay/index.json\).*--overwrite"):
         claim_run_dir(tmp_path, resume=False, overwrite=False)
     assert claim_run_dir(tmp_path, resume=True, overwrite=False) == []  # resuming it: all kept
     assert (tmp_path / "checkpoint.pt").read_bytes() == b"ck"
-    assert claim_run_dir(tmp_path, resume=False, overwrite=True) == ["checkpoint.pt", "replay", "tb"]
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["my_notes.txt"]  # only the run's outputs go
+    with pytest.raises(ConfigError, match="choose one"):
+        claim_run_dir(tmp_path, resume=True, overwrite=True)
+    # a folder that holds more than a run (say --run-dir ~) is not emptied by --overwrite
+    (tmp_path / "my_notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match=r"holds more than a run \(my_notes.txt\)"):
+        claim_run_dir(tmp_path, resume=False, overwrite=True)
+    assert (tmp_path / "checkpoint.pt").exists() and (tmp_path / "my_notes.txt").exists()
+    (tmp_path / "my_notes.txt").unlink()
+    (tmp_path / ".checkpoint.pt.tmp").write_bytes(b"half")  # an interrupted atomic write
+    assert claim_run_dir(tmp_path, resume=False, overwrite=True) == [
+        ".checkpoint.pt.tmp",
+        "checkpoint.pt",
+        "replay",
+        "tb",
+    ]
+    assert not any(tmp_path.iterdir())
     assert "replay" in RUN_OUTPUTS and "my_notes.txt" not in RUN_OUTPUTS
 
 
@@ -45,7 +58,10 @@ def test_ppod_train_twice_into_one_run_dir_is_refused_and_keeps_the_first_run(tm
     assert (tmp_path / "checkpoint.pt").read_bytes() == first
     assert train_main([*args, "--overwrite"]) == 0
     assert "--overwrite: removed" in capsys.readouterr().err
-    assert train_main([*args[:-6], "--frames", "384", "--resume"]) == 0  # continuing it is not refused
+    assert train_main([*args, "--frames", "384", "--resume"]) == 0  # continuing it is not refused
+    with pytest.raises(SystemExit):  # one or the other
+        train_main([*args, "--resume", "--overwrite"])
+    assert "not allowed with argument" in capsys.readouterr().err
 
 
 def test_ppod_launch_into_a_run_dir_holding_a_run_is_refused_before_any_node_starts(tmp_path, monkeypatch, capsys):

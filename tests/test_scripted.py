@@ -160,7 +160,7 @@ def test_human_like_lunar_lander_demos_are_successes_and_reproducible(tmp_path):
     assert main(["make", "corridor", "--demonstrator", "human", "--out", str(tmp_path / "d")]) == 2
 
 
-def test_demos_make_refuses_a_folder_holding_bags_before_running_and_force_replaces_them(tmp_path, capsys):
+def test_demos_make_refuses_a_folder_holding_bags_before_running_and_force_replaces_them(tmp_path, capsys, monkeypatch):
     from ppod_ros.tools.demos import main
 
     out = tmp_path / "corridor"
@@ -173,6 +173,19 @@ def test_demos_make_refuses_a_folder_holding_bags_before_running_and_force_repla
     err = capsys.readouterr().err
     assert "holds 2 episode bag(s) already" in err and "--force" in err and "Traceback" not in err
     assert bag.read_bytes() == before and (out / "demo_007.mcap").exists()  # nothing touched
+    # a forced remake that fails leaves the old bags as they were (the new set is swapped in whole)
+    from ppod_ros.envs import scripted
+
+    def gives_up(*_args, **_kw):
+        raise RuntimeError("the controller gave up")
+
+    with monkeypatch.context() as mp:
+        mp.setattr(scripted, "make_demos", gives_up)
+        capsys.readouterr()
+        assert main(["make", "corridor", "--out", str(out), "--force"]) == 1
+        assert "the controller gave up" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["demo_000.mcap", "demo_007.mcap"]
+    assert bag.read_bytes() == before and not list(tmp_path.glob(".corridor.new-*"))  # nothing left behind
     assert main(["make", "corridor", "--out", str(out), "--force"]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["demo_000.mcap"]  # the stale bag is not trained on
     assert main(["check", str(out), "--task", "corridor"]) == 0

@@ -89,7 +89,7 @@ def test_bridge_publishes_frames_and_takes_cmd_vel():
                     while model.teleop.driver(0) is None and time.monotonic() < deadline:
                         await asyncio.sleep(0.02)
                     assert (model.teleop.driver(0) or 0) >= FOXGLOVE_CLIENT_BASE  # a Foxglove client drives
-                    assert model.tick(100.0) == [(0, 0.5, 1.0)]
+                    assert model.tick(time.monotonic()) == [(0, 0.5, 1.0)]
 
         asyncio.run(asyncio.wait_for(go(), 30))
         assert bridge.rejected == 0

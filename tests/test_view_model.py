@@ -221,21 +221,19 @@ def test_teleop_twist_is_clipped_and_checked():
 
 def test_a_held_command_stops_when_its_page_or_foxglove_client_falls_silent():
     """A connection that dies without a close, or Foxglove's Teleop panel whose button was let go
-    (it stops publishing, sends no zero twist): the robot stops within hold_timeout."""
-    tel = Teleop(rate_hz=10.0, hold_timeout=1.5)
+    (it stops publishing, sends no zero twist): the robot stops within the hold timeout (a page
+    beats every 250 ms; the panel re-sends at 1 Hz by default, so a twist holds longer)."""
+    tel = Teleop(rate_hz=10.0, hold_timeout=1.5, twist_hold_timeout=3.0)
     tel.drivable = {0, 1}
     assert tel.key(1, 0, "i", 0.0) is None and tel.twist(9, 1, 0.5, 0.0, 0.0) is None
     assert sorted(tel.due(0.0)) == [(0, 1.0, 0.0), (1, 0.5, 0.0)]
-    for t in np.arange(0.25, 3.0, 0.25):  # page 1 keeps its heartbeat; client 9 went quiet at 0
+    for t in np.arange(0.25, 4.01, 0.25):  # page 1 keeps its heartbeat; client 9 went quiet at 0
         tel.heard(1, float(t))
         tel.due(float(t))
-        if t <= 1.5:
-            assert tel.driver(1) == 9
-        else:
-            assert tel.driver(1) is None
-    assert tel.driver(0) == 1 and tel.due(3.1) == [(0, 1.0, 0.0)]  # still heard: it still drives
-    assert tel.due(4.7) == [(0, 0.0, 0.0)] and tel.driver(0) is None  # silent since 2.75: one stop
-    assert tel.due(6.0) == []
+        assert tel.driver(1) == (9 if t <= 3.0 else None), t
+    assert tel.driver(0) == 1 and tel.due(4.2) == [(0, 1.0, 0.0)]  # still heard: it still drives
+    assert tel.due(5.6) == [(0, 0.0, 0.0)] and tel.driver(0) is None  # silent since 4.0: one stop
+    assert tel.due(7.0) == []
     with pytest.raises(ValueError, match="rates must be > 0"):
         Teleop(rate_hz=0.0)
 
@@ -438,6 +436,10 @@ def test_capture_from_the_model_suspends_the_teleop_of_its_slot(tmp_path):
     assert port.twists[-1] == (1.0, 0.0)  # heard 1.4 s ago: still driving
     m.tick(4.1)
     assert port.twists[-1] == (0.0, 0.0) and ctl.state == RUNNING  # 1.6 s of silence: a stop
+    # another page (or this one reconnected, with a new client id) that sends a key drives it now
+    assert m.command(3, {"type": "key", "slot": 0, "key": "i"}, 4.2) is None
+    m.tick(4.3)
+    assert port.twists[-1] == (1.0, 0.0) and m.capture_client == 3
 
 
 # -- the page's assets ------------------------------------------------------------------------------------

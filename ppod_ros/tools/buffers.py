@@ -59,6 +59,8 @@ def read_store(directory: Path):
 
 def _row(buffer: str, id_: int, demo: bool, ep: Episode, p_in_buffer: float, p_buffer: float) -> dict:
     v = np.asarray(ep.values, dtype=np.float64)
+    if ep.ends_terminal:  # as the priority: V(s_T) of a terminal state is no estimate (episode_priority)
+        v = v[:-1]
     finite = np.isfinite(v)
     t_max = int(np.argmax(np.where(finite, v, -np.inf))) if finite.any() else None
     return {

@@ -18,6 +18,7 @@ capture path a human uses (:mod:`ppod_ros.tools.capture`).
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -68,25 +69,27 @@ def make_scripted_demos(
             raise ValueError(f"no human-like demonstrator for {task} (there is one for {', '.join(HUMAN_LIKE)})")
         controller = getattr(scripted, HUMAN_LIKE[task])(seed=seed)
     out = (default_dir(task + ("_human" if demonstrator == "human" else ""))) if out is None else Path(out)
-    check_out(out, force)
-    out.mkdir(parents=True, exist_ok=True)
     # a human-like demonstrator fails often: try enough seeds for n successes
     tries = None if demonstrator != "human" else 20 * n + 20
-    episodes = scripted.make_demos(env_id, controller, n, seed, max_tries=tries, reset_options=reset_options)
-    paths = []
-    for i, ep in enumerate(episodes):
-        ep.meta["task"] = task
-        ep.meta["source"] = "human_like" if demonstrator == "human" else "scripted"
-        p = out / f"demo_{i:03d}.mcap"
-        write_episode(p, ep, overwrite=force)
-        paths.append(p)
-        log(f"{p}: {len(ep)} steps, return {ep.ret:.3f}")
-    return paths
+
+    def record(stage: Path) -> list[Path]:
+        episodes = scripted.make_demos(env_id, controller, n, seed, max_tries=tries, reset_options=reset_options)
+        paths = []
+        for i, ep in enumerate(episodes):
+            ep.meta["task"] = task
+            ep.meta["source"] = "human_like" if demonstrator == "human" else "scripted"
+            p = stage / f"demo_{i:03d}.mcap"
+            write_episode(p, ep)
+            paths.append(p)
+            log(f"{out / p.name}: {len(ep)} steps, return {ep.ret:.3f}")
+        return paths
+
+    return replace_bags(out, force, record)
 
 
-def check_out(out: Path, force: bool) -> None:
-    """Refuse (``FileExistsError``) an output that is not a folder, or a folder that holds episode
-    bags already (training loads every bag of a demo folder), unless ``force``: nothing is run first."""
+def check_out(out: Path, force: bool) -> list[Path]:
+    """The episode bags ``out`` holds (training loads every bag of a demo folder). Refuses
+    (``FileExistsError``) an output that is not a folder, or one that holds bags, unless ``force``."""
     from ppod_ros.io.bags import episode_bags
 
     if out.exists() and not out.is_dir():
@@ -97,12 +100,33 @@ def check_out(out: Path, force: bool) -> None:
         raise FileExistsError(
             f"{out} holds {len(old)} episode bag(s) already ({names}); --force replaces them, or choose another --out"
         )
-    if old:  # forced: bags this run does not rewrite would be trained on beside the new ones
-        for p in old:
+    return old
+
+
+def replace_bags(out: Path, force: bool, record) -> list[Path]:
+    """Run ``record(stage)`` (it writes the new bags into the folder ``stage`` and returns them), then
+    put them in ``out`` in place of the bags it held (:func:`check_out` first: nothing runs if it is
+    refused). The new set is recorded beside ``out`` and swapped in only once complete, so a failed
+    or interrupted run leaves the old bags as they were."""
+    import tempfile
+
+    old = check_out(out, force)
+    out.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.new-", dir=out.parent))
+    try:
+        made = record(stage)
+        for p in old:  # bags the new set does not rewrite would be trained on beside it
             if p.is_dir():
                 shutil.rmtree(p)
             else:
                 p.unlink()
+        placed = []
+        for p in made:
+            os.replace(p, out / p.name)
+            placed.append(out / p.name)
+        return placed
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
 
 
 def _bags(target: Path) -> list[Path]:
@@ -166,13 +190,17 @@ def main(argv: list[str] | None = None) -> int:
                         "--n and --demonstrator do not apply"
                     )
                 out = default_dir(args.task) if args.out is None else args.out
-                check_out(out, args.force)
-                make_arena_demo(args.task, out / "demo_000.mcap", seed=args.seed)
+                replace_bags(
+                    out, args.force, lambda stage: [make_arena_demo(args.task, stage / "demo_000.mcap", args.seed)]
+                )
             else:
                 raise ValueError(f"unknown task '{args.task}'")
         except (ValueError, FileExistsError) as exc:
             print(f"ppod demos: {exc}", file=sys.stderr)
             return 2
+        except RuntimeError as exc:  # the demonstrator did not succeed: the folder is as it was
+            print(f"ppod demos: {exc}; {args.out or 'the folder'} is left as it was", file=sys.stderr)
+            return 1
         return 0
 
     from ppod_ros.io.bags import EpisodeFileError, read_episode

@@ -157,6 +157,11 @@ class Launcher:
                 self.out.flush()
             except (OSError, ValueError):  # BrokenPipeError, EIO, a closed file
                 self._out_gone = True
+                if self.out is sys.stdout:  # else the exit's flush of stdout fails again (exit code 120)
+                    try:
+                        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+                    except (OSError, ValueError):
+                        pass
 
     def _pump(self, child: _Child, proc: subprocess.Popen) -> None:
         log = None
@@ -430,11 +435,14 @@ def main(argv: list[str] | None = None) -> int:
         "--grace", type=float, default=10.0, help="seconds between SIGINT and SIGTERM when stopping (default 10)"
     )
     ap.add_argument("--no-color", action="store_true", help="no colours in the output")
-    ap.add_argument(
+    again = ap.add_mutually_exclusive_group()
+    again.add_argument(
         "--resume", action="store_true", help="continue the run in run_dir (ros.resume; the learner and replay node)"
     )
-    ap.add_argument(
-        "--overwrite", action="store_true", help="replace the run run_dir holds (else a run_dir with a run is refused)"
+    again.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the run run_dir holds (else a run_dir with a run is refused; a sim-only machine has none)",
     )
     args = ap.parse_args(argv)
 

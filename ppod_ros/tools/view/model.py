@@ -369,8 +369,11 @@ def _place_exclusively(src: Path, dest: Path) -> None:
 
 # --- tele-op --------------------------------------------------------------------------------------------
 #: s without a word from the driving page (its heartbeat comes every ``view.js`` ALIVE_MS, 250 ms)
-#: or Foxglove client before its held command stops (see :class:`Teleop`)
+#: before its held command stops (see :class:`Teleop`)
 HOLD_TIMEOUT = 1.5
+#: the same for a Foxglove client's twist: its Teleop panel re-sends at ``publishRate``, 1 Hz by
+#: default, while a button is held
+TWIST_HOLD_TIMEOUT = 3.0
 
 
 @dataclass
@@ -382,6 +385,7 @@ class _Drive:
     published: tuple[float, float] | None = None
     released: bool = False
     heard: float = -math.inf  # when the driving page (or Foxglove client) last sent anything
+    timeout: float = math.inf  # its command stops after this long without a word
 
 
 class Teleop:
@@ -394,10 +398,11 @@ class Teleop:
     a flood of keys collapses into the latest), the held one every ``1 / rate_hz`` s (the simulator
     drops a ``cmd_vel`` older than ``ros.cmd_vel_timeout``), and one stop when its page goes away
     (:meth:`release`) or falls silent for ``hold_timeout`` s (:meth:`heard`: the page sends a
-    heartbeat while it is open, Foxglove's Teleop panel re-sends its twist while a button is held
-    and nothing on release). So a connection that dies without a close (a dropped ssh tunnel or
-    Wi-Fi) or a released panel button stops the robot within ``hold_timeout``, not when the socket
-    times out. One page drives a slot at a time: the last one that pressed a key."""
+    heartbeat while it is open), ``twist_hold_timeout`` s for a twist (Foxglove's Teleop panel
+    re-sends it while a button is held and sends nothing on release). So a connection that dies
+    without a close (a dropped ssh tunnel or Wi-Fi) or a released panel button stops the robot
+    within that time, not when the socket times out. One page drives a slot at a time: the last one
+    that pressed a key."""
 
     def __init__(
         self,
@@ -406,11 +411,13 @@ class Teleop:
         speed: float = 1.0,
         turn: float = 1.0,
         hold_timeout: float = HOLD_TIMEOUT,
+        twist_hold_timeout: float = TWIST_HOLD_TIMEOUT,
     ):
         if rate_hz <= 0 or max_hz <= 0:
             raise ValueError(f"tele-op rates must be > 0 (rate {rate_hz}, max {max_hz})")
         self.hold_dt = 1.0 / rate_hz
         self.hold_timeout = float(hold_timeout)
+        self.twist_hold_timeout = float(twist_hold_timeout)
         self.min_dt = 1.0 / max_hz
         self.speed, self.turn = float(speed), float(turn)
         self.drivable: set[int] = set()
@@ -445,7 +452,7 @@ class Teleop:
         d = self.drives.get(slot)
         if d is None or d.client != client:
             d = self.drives[slot] = _Drive(client, last_pub=d.last_pub if d else -math.inf)
-        d.linear, d.angular, d.released, d.heard = tw[0], tw[1], False, now
+        d.linear, d.angular, d.released, d.heard, d.timeout = tw[0], tw[1], False, now, self.hold_timeout
         return None
 
     def twist(self, client: int, slot: int, linear: float, angular: float, now: float) -> str | None:
@@ -464,7 +471,7 @@ class Teleop:
             d = self.drives[slot] = _Drive(client, last_pub=d.last_pub if d else -math.inf)
         d.linear = min(max(lin, -self.speed), self.speed)
         d.angular = min(max(ang, -self.turn), self.turn)
-        d.released, d.heard = False, now
+        d.released, d.heard, d.timeout = False, now, self.twist_hold_timeout
         return None
 
     def release(self, client: int) -> None:
@@ -483,7 +490,7 @@ class Teleop:
         for slot, d in list(self.drives.items()):
             if slot in self.suspended:
                 continue
-            if not d.released and now - d.heard > self.hold_timeout:  # its page fell silent: one stop
+            if not d.released and now - d.heard > d.timeout:  # its page or client fell silent: one stop
                 d.linear, d.angular, d.released = 0.0, 0.0, True
             cmd = (d.linear, d.angular)
             since = now - d.last_pub
@@ -788,6 +795,7 @@ class ViewModel:
     def _key(self, client: int, msg: dict, now: float) -> dict | None:
         slot, key = int(msg["slot"]), msg["key"]
         if self.capture.state == RUNNING and self.capture.slot == slot:
+            self.capture_client, self._capture_heard = client, now  # the page that drives it now
             self.capture.key(key)
             return None
         why = self.teleop.key(client, slot, key, now)
