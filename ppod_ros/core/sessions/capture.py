@@ -82,15 +82,26 @@ class DemoWriter:
         self.successes = 0
 
     def prepare(self) -> None:
-        """Make the output folder and check that bags can be written there, before any episode is
-        driven (``OSError`` with the reason): a demonstration must not be lost at its end."""
+        """Check, before any episode is driven, that bags can be written to the output folder
+        (``OSError`` with the reason): a demonstration must not be lost at its end. A folder that
+        does not exist yet is not made here (a run that keeps nothing leaves nothing behind): its
+        nearest existing parent must be a folder that can be written to."""
+        import os
         import tempfile
 
-        if self.out_dir.exists() and not self.out_dir.is_dir():
-            raise NotADirectoryError(f"--out {self.out_dir} is not a folder")
-        self.out_dir.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=self.out_dir, prefix=".write-check-"):
-            pass
+        d = self.out_dir
+        if d.exists():
+            if not d.is_dir():
+                raise NotADirectoryError(f"--out {d} is not a folder")
+            with tempfile.NamedTemporaryFile(dir=d, prefix=".write-check-"):
+                return
+        parent = d.parent
+        while not parent.exists():
+            parent = parent.parent
+        if not parent.is_dir():
+            raise NotADirectoryError(f"{parent} is not a folder")
+        if not os.access(parent, os.W_OK | os.X_OK):
+            raise PermissionError(f"{parent} cannot be written to")
 
     def next_path(self) -> Path:
         """The first free ``<stem>_NNN.mcap``: bags already in the folder are never overwritten."""
