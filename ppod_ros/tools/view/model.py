@@ -384,7 +384,6 @@ class _Drive:
     last_pub: float = -math.inf
     published: tuple[float, float] | None = None
     released: bool = False
-    heard: float = -math.inf  # when the driving page (or Foxglove client) last sent anything
     timeout: float = math.inf  # its command stops after this long without a word
 
 
@@ -417,6 +416,7 @@ class Teleop:
             raise ValueError(f"tele-op rates must be > 0 (rate {rate_hz}, max {max_hz})")
         self.hold_dt = 1.0 / rate_hz
         self.hold_timeout = float(hold_timeout)
+        self.heard_at: dict[int, float] = {}  # page or Foxglove client -> when it last sent anything
         self.twist_hold_timeout = float(twist_hold_timeout)
         self.min_dt = 1.0 / max_hz
         self.speed, self.turn = float(speed), float(turn)
@@ -435,9 +435,11 @@ class Teleop:
 
     def heard(self, client: int, now: float) -> None:
         """Page (or Foxglove client) ``client`` sent something at ``now``: its held commands go on."""
-        for d in self.drives.values():
-            if d.client == client:
-                d.heard = max(d.heard, now)
+        self.heard_at[client] = max(self.heard_at.get(client, -math.inf), now)
+
+    def silent_for(self, client: int | None, now: float) -> float:
+        """Seconds since ``client`` last sent anything (``inf``: never, or it went away)."""
+        return now - self.heard_at.get(client, -math.inf) if client is not None else math.inf
 
     def key(self, client: int, slot: int, key: str, now: float) -> str | None:
         """A key press from page ``client`` at ``now``; None if accepted, else why not."""
@@ -452,7 +454,8 @@ class Teleop:
         d = self.drives.get(slot)
         if d is None or d.client != client:
             d = self.drives[slot] = _Drive(client, last_pub=d.last_pub if d else -math.inf)
-        d.linear, d.angular, d.released, d.heard, d.timeout = tw[0], tw[1], False, now, self.hold_timeout
+        d.linear, d.angular, d.released, d.timeout = tw[0], tw[1], False, self.hold_timeout
+        self.heard(client, now)
         return None
 
     def twist(self, client: int, slot: int, linear: float, angular: float, now: float) -> str | None:
@@ -471,11 +474,13 @@ class Teleop:
             d = self.drives[slot] = _Drive(client, last_pub=d.last_pub if d else -math.inf)
         d.linear = min(max(lin, -self.speed), self.speed)
         d.angular = min(max(ang, -self.turn), self.turn)
-        d.released, d.heard, d.timeout = False, now, self.twist_hold_timeout
+        d.released, d.timeout = False, self.twist_hold_timeout
+        self.heard(client, now)
         return None
 
     def release(self, client: int) -> None:
         """The page ``client`` is gone (closed tab, hidden tab): its slots get one stop."""
+        self.heard_at.pop(client, None)
         for d in self.drives.values():
             if d.client == client:
                 d.linear, d.angular, d.released = 0.0, 0.0, True
@@ -490,7 +495,7 @@ class Teleop:
         for slot, d in list(self.drives.items()):
             if slot in self.suspended:
                 continue
-            if not d.released and now - d.heard > d.timeout:  # its page or client fell silent: one stop
+            if not d.released and self.silent_for(d.client, now) > d.timeout:  # its page fell silent: one stop
                 d.linear, d.angular, d.released = 0.0, 0.0, True
             cmd = (d.linear, d.angular)
             since = now - d.last_pub
@@ -751,7 +756,6 @@ class ViewModel:
         self.capture = capture or CaptureController(None, None, "")
         self.graph = Graph()
         self.capture_client: int | None = None  # the page that started the running capture
-        self._capture_heard = -math.inf  # when that page last sent anything
         self.camera = CameraChoice(lambda: self.status.badges)
         self.info = dict(info or {})
         self.bad_commands = 0
@@ -765,8 +769,6 @@ class ViewModel:
         kind = msg.get("type")
         with self.lock:
             self.teleop.heard(client, now)  # any message: the page is there
-            if client == self.capture_client:
-                self._capture_heard = now
             try:
                 if kind == "alive":
                     return None  # the page's heartbeat
@@ -795,7 +797,7 @@ class ViewModel:
     def _key(self, client: int, msg: dict, now: float) -> dict | None:
         slot, key = int(msg["slot"]), msg["key"]
         if self.capture.state == RUNNING and self.capture.slot == slot:
-            self.capture_client, self._capture_heard = client, now  # the page that drives it now
+            self.capture_client = client  # the page that drives it now
             self.capture.key(key)
             return None
         why = self.teleop.key(client, slot, key, now)
@@ -813,7 +815,7 @@ class ViewModel:
             if why is None:  # the held command moves into the capture session; after it, a new key
                 self.teleop.suspended = {slot}
                 self.teleop.drives.pop(slot, None)
-                self.capture_client, self._capture_heard = client, now
+                self.capture_client = client
         elif action == "stop":
             why = self.capture.stop()
         elif action == "keep":
@@ -827,7 +829,10 @@ class ViewModel:
     def tick(self, now: float) -> list[tuple[int, float, float]]:
         """The node's periodic call: runs the capture, returns the twists to publish."""
         with self.lock:
-            if self.capture.state == RUNNING and now - self._capture_heard > self.teleop.hold_timeout:
+            if (
+                self.capture.state == RUNNING
+                and self.teleop.silent_for(self.capture_client, now) > self.teleop.hold_timeout
+            ):
                 self.capture.hold_stop()  # the page that drives it fell silent: the robot stops
             self.capture.tick(now)
             if self.capture.state != RUNNING:
