@@ -21,7 +21,9 @@ at several snapshots and at the end (the paper's Figure S1), with a GIF of one f
 
 Per update the history records the success rate over the last 100 live episodes, the mean return
 and length, rho, phi, |D_R|, |D_V|, the replay share of the update's frames, the entropy, the
-critic's max V on the demonstration's states, and the training's wall time (``time``, carried over
+critic's max V on the demonstration's states, the policy's mean probability of the replayed
+actions and the KL and clip fraction over the live steps (``replay_prob``, ``approx_kl_live``,
+``clip_fraction_live``: ``ppod_ros/algo/ppo.py``), and the training's wall time (``time``, carried over
 the sittings; ``train_time_s`` is its value at the last update). ``OUT/<method>_s<seed>.json``
 holds each run's curve, ``OUT/summary.json`` per method ``final_success`` (a list, one per seed),
 ``frames``, ``frames_to_0.5``, ``frames_to_0.9``, ``best_success``, and the replay share and the
@@ -53,7 +55,17 @@ from ppod_ros.experiment import REPLAY_KEYS  # noqa: E402  (the run logger's own
 # no value buffer (phi 0: cloning D_V's failures would be a baseline the paper did not run)
 METHODS = {"ppod": [], "ppo": ["algo=ppo"], "ppo_bc": ["algo=ppo_bc", "replay.phi=0"], "bc": ["algo=bc"]}
 # what the history keeps of each update's row
-KEYS = ("frames", "time", *REPLAY_KEYS, "demo_value_max", "entropy", "fps")
+KEYS = (
+    "frames",
+    "time",
+    *REPLAY_KEYS,
+    "demo_value_max",
+    "entropy",
+    "replay_prob",
+    "approx_kl_live",
+    "clip_fraction_live",
+    "fps",
+)
 
 
 def load() -> str:

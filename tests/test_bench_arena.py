@@ -43,6 +43,8 @@ def test_a_run_over_two_sittings_appends_its_curve_and_summarises(bench, tmp_pat
     times = [h["time"] for h in run["history"]]
     assert times == sorted(times) and run["train_time_s"] == times[-1]
     assert all(0.0 <= h["replay_share"] <= 1.0 for h in run["history"])
+    probs = [h["replay_prob"] for h in run["history"] if h["replay_prob"] == h["replay_prob"]]  # NaN: no replay
+    assert probs and all(0.0 < p <= 1.0 for p in probs) and all(h["approx_kl_live"] >= 0 for h in run["history"])
     summary = json.loads((tmp_path / "summary.json").read_text())["methods"]["ppod"]
     assert summary["frames"] == [256] and summary["seeds"] == [0] and len(summary["final_success"]) == 1
     assert len(summary["frames_to_0.5"]) == 1 and len(summary["replay_share_last_20_updates"]) == 1

@@ -109,6 +109,24 @@ def test_ratio_is_pi_theta_when_behaviour_logp_is_zero():
     assert (terms["ratio"] < 1).all()
 
 
+def test_live_and_replayed_statistics_are_split():
+    """approx_kl / clip_fraction over all steps count a replayed step's ratio pi(a|s) < 1 as drift;
+    the _live ones do not, and replay_prob is the mean pi(a|s) of the replayed actions."""
+    model = build_model((5,), np.float32, Discrete(4), ModelConfig())
+    st = _discrete_storage(model, replay_envs=(0,))
+    with torch.no_grad():
+        probs = F.softmax(model.policy_head(model.policy_net(torch.from_numpy(st.obs[:, 0]))), -1)
+        pi_a = probs.gather(-1, torch.from_numpy(st.actions[:, 0]).long()).squeeze(-1)
+    # one epoch, one minibatch: the statistics are taken before the only step
+    stats = PPO(model, ppo_cfg(epochs=1, num_minibatches=1), seed=0).update(st)
+    assert stats["approx_kl_live"] == pytest.approx(0.0, abs=1e-6)
+    assert stats["clip_fraction_live"] == 0.0
+    assert stats["approx_kl"] > 0.05 and stats["clip_fraction"] > 0.2  # env 0's quarter of the steps
+    assert stats["replay_prob"] == pytest.approx(float(pi_a.mean()), rel=1e-5)
+    plain = PPO(model, ppo_cfg(epochs=1, num_minibatches=1), seed=0).update(_discrete_storage(model))
+    assert math.isnan(plain["replay_prob"]) and math.isfinite(plain["approx_kl_live"])
+
+
 def test_bc_loss_is_cross_entropy_on_logits():
     logits = torch.tensor([[2.0, -1.0, 0.5], [0.0, 3.0, -2.0]])
     actions = torch.tensor([[2.0], [1.0]])

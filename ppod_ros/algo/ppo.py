@@ -29,8 +29,13 @@ clipped to ``max_grad_norm`` (global L2 norm) and applied with Adam (``eps = ada
 Reported statistics (means over all minibatches of all epochs): ``policy_loss`` (clipped
 surrogate over the PPO steps), ``value_loss``, ``entropy``, ``approx_kl`` (``E[(r - 1) - log r]``,
 over all steps: replayed steps contribute, so under PPO+D it is not an on-policy KL),
-``clip_fraction`` (fraction of steps with ``|r - 1| > eps``), ``bc_loss`` (0 unless ``ppo_bc``),
-``grad_norm`` (before clipping) and ``explained_variance`` of the rollout values.
+``clip_fraction`` (fraction of steps with ``|r - 1| > eps``, all steps too), ``bc_loss`` (0 unless
+``ppo_bc``), ``grad_norm`` (before clipping) and ``explained_variance`` of the rollout values.
+Because a replayed step's ratio is ``pi_theta(a_t|s_t)`` itself, three more split the two sources
+(pooled over every step of the update, NaN when it had none of them): ``approx_kl_live`` and
+``clip_fraction_live``, the usual PPO health signals over the live steps only, and
+``replay_prob``, the mean probability (discrete) or density (continuous) the policy gives a
+replayed step's action, which rises as the policy takes up the demonstrations.
 """
 
 from __future__ import annotations
@@ -172,6 +177,7 @@ class PPO:
         c = self.cfg
         self.model.train()
         sums: dict[str, float] = defaultdict(float)
+        split: dict[str, float] = defaultdict(float)  # the live / replayed split, pooled over steps
         n = 0
         for _ in range(c.epochs):
             for mb in storage.minibatches(
@@ -189,7 +195,21 @@ class PPO:
                     sums[k] += float(terms[k].detach())
                 sums["grad_norm"] += float(grad_norm)
                 n += 1
+                with torch.no_grad():
+                    ratio = terms["ratio"].detach()
+                    replayed = mb["logps"] == 0.0  # behaviour probability 1: the marker of a replayed step
+                    live = ~replayed
+                    kl = (ratio - 1.0) - torch.log(ratio)
+                    split["live"] += float(live.sum())
+                    split["kl_live"] += float(kl[live].sum())
+                    split["clipped_live"] += float(((ratio[live] - 1.0).abs() > c.clip).sum())
+                    split["replayed"] += float(replayed.sum())
+                    split["prob_replayed"] += float(ratio[replayed].sum())
         stats = {k: v / max(n, 1) for k, v in sums.items()}
+        nan = float("nan")
+        stats["approx_kl_live"] = split["kl_live"] / split["live"] if split["live"] else nan
+        stats["clip_fraction_live"] = split["clipped_live"] / split["live"] if split["live"] else nan
+        stats["replay_prob"] = split["prob_replayed"] / split["replayed"] if split["replayed"] else nan
         stats["explained_variance"] = explained_variance(storage.values.ravel(), storage.returns.ravel())
         stats["updates"] = n
         return stats
