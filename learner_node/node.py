@@ -6,7 +6,7 @@ It subscribes the same per-slot topics whatever the source (live sim or replay):
 or could know, where a step came from. Which policy serves (training, BC's evaluation, inference
 only), the checkpoints and the summary are :class:`ppod_ros.core.sessions.learner_run.LearnerRun`'s,
 through the experiment's run logger as in ``ppod train``; at the frame budget the node exits with
-code 0.
+code 0, stopped before it with 130 (``LearnerRun.exit_code``).
 """
 
 from __future__ import annotations
@@ -73,7 +73,6 @@ class LearnerNode(Node):
             self.create_timer(min(1.0, (cfg.ros.update_timeout or 4.0) / 4), self._tick)
         self._flush = self.create_timer(max(cfg.ros.batch_wait, 1e-4), lambda: self.session.flush(time.monotonic()))
         self._flush.cancel()
-        self.exit_code = 0
         self.get_logger().info(
             f"{cfg.algo} on {cfg.env_id}: {self.n} slots, {cfg.total_frames} frames (at {self.learner.frames}), "
             f"model {type(self.learner.model).__name__}, run_dir {cfg.run_dir}"
@@ -82,6 +81,10 @@ class LearnerNode(Node):
     @property
     def finished(self) -> bool:
         return self.learner.done
+
+    @property
+    def exit_code(self) -> int:
+        return self.run.exit_code  # 0 only when the run is over (or serves only): LearnerRun.exit_code
 
     # -- the session's port ---------------------------------------------------------------------
     def publish_action(self, slot: int, action: ActionMsg, resend: bool = False) -> None:

@@ -30,6 +30,15 @@ def test_the_learner_exiting_0_stops_the_stack_with_0(tmp_path):
     assert "sim_node stopped" in out  # stopped by the launcher, not left running
 
 
+def test_a_learner_stopped_before_its_budget_is_not_taken_for_a_finished_one(tmp_path):
+    stopped = "raise SystemExit(130)"  # LearnerRun.exit_code of a run stopped by a signal not the launcher's
+    code, out = run(tmp_path, [spec("sim_node", SLEEPER), spec("learner_node", stopped)])
+    assert code == 1 and "frame budget reached" not in out
+    assert "learner_node stopped (stopped by a signal before its end, exit code 130)" in out
+    code, out = run(tmp_path, [spec("sim_node", SLEEPER), spec("learner_node", stopped)], respawn=True, respawn_delay=0)
+    assert "respawning learner_node" in out and "frame budget reached" not in out
+
+
 def test_a_configuration_error_stops_the_stack_even_with_respawn(tmp_path):
     code, out = run(tmp_path, [spec("sim_node", SLEEPER), spec("replay_node", "raise SystemExit(2)")], respawn=True)
     assert code == 1 and "replay_node could not start (configuration error" in out and "respawning" not in out

@@ -12,7 +12,7 @@ import torch
 import ppod_ros.envs  # noqa: F401
 from ppod_ros.algo.sources import LiveSlot
 from ppod_ros.core.config import ConfigError, load_config
-from ppod_ros.core.sessions.learner_run import LearnerRun, replay_numbers
+from ppod_ros.core.sessions.learner_run import STOPPED_EARLY, LearnerRun, replay_numbers
 from ppod_ros.experiment import build
 
 REPO = Path(__file__).resolve().parents[1]
@@ -68,8 +68,9 @@ def test_training_records_the_replay_status_and_writes_checkpoint_and_summary(tm
     run = _run(tmp_path, "algo=ppod")
     assert not run.inference_only and run.offline is None
     run.on_status([REPLAY])
+    assert run.exit_code == STOPPED_EARLY  # not started: stopped now, it has not finished
     steps = _drive(run)
-    assert run.done and run.learner.updates == 2
+    assert run.done and run.learner.updates == 2 and run.exit_code == 0
     assert [row["rho"] for row in run.logger.history] == [0.25, 0.25]  # the replay node's, not a default
     summary = run.finish(steps_in=steps, wall_s=1.5)
     assert summary["frames"] == 128 and summary["replay/rho"] == 0.25 and summary["replay/dr_size"] == 3.0
@@ -89,7 +90,7 @@ def test_a_run_stopped_early_keeps_a_checkpoint_and_writes_no_summary(tmp_path):
     assert run.finish(0, 0.0) is None and not (tmp_path / "checkpoint.pt").exists()  # nothing trained
     run = _run(tmp_path, "algo=ppo")
     _drive(run, steps=40)  # past the first update, short of the budget
-    assert not run.done and run.learner.frames > 0
+    assert not run.done and run.learner.frames > 0 and run.exit_code == STOPPED_EARLY == 130
     assert run.finish(80, 1.0) is None
     assert (tmp_path / "checkpoint.pt").is_file() and not (tmp_path / "summary.json").exists()
 
@@ -106,6 +107,7 @@ def test_bc_fits_then_evaluates_and_saves_its_model(tmp_path):
     assert run.offline is not None and run.offline["demos"] == 1
     assert (tmp_path / "bc_model.pt").is_file()  # kept from the fit on, should the evaluation be cut short
     steps = _drive(run)
+    assert run.exit_code == 0  # its evaluation is done
     summary = run.finish(steps, 2.0)
     assert summary["episodes"] == 2 and summary["demos"] == 1 and "final_bc_loss" in summary
     assert (tmp_path / "bc_model.pt").is_file() and not (tmp_path / "checkpoint.pt").exists()
@@ -124,7 +126,7 @@ def test_inference_only_serves_the_runs_policy_and_writes_nothing(tmp_path):
     served, want = run.learner.model.state_dict(), trained.learner.model.state_dict()
     assert served.keys() == want.keys() and all(torch.equal(served[k], want[k]) for k in want)
     _drive(run, steps=100)
-    assert not run.done  # serves until stopped
+    assert not run.done and run.exit_code == 0  # serves until stopped: being stopped is its end
     assert run.finish(200, 1.0) is None
     assert {p: p.stat().st_mtime_ns for p in tmp_path.rglob("*")} == before
 

@@ -50,7 +50,9 @@ def test_launch_starts_and_stops_the_stack(node_procs, ros_env, ros_domain, tmp_
     out = launch.output()
     for name in pids:
         assert re.search(rf"^\[{name}\] +\[INFO\]", out, re.M), f"no prefixed log line of {name}:\n{out[-3000:]}"
-        assert f"{name} stopped (exit code 0)" in out, out[-3000:]
+        # the learner stopped short of its budget says so (130), the others' end is being stopped
+        code = "stopped by a signal before its end, exit code 130" if name == "learner_node" else "exit code 0"
+        assert f"{name} stopped ({code})" in out, out[-3000:]
         assert _gone(pids[name])
     assert "ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST" in out and f"ROS_DOMAIN_ID={ros_domain}" in out
     assert "replay store saved" in out and (run_dir / "replay").is_dir()

@@ -24,7 +24,9 @@ available from the wheels).
 * A stack resumed by hand (``ros.resume``) gives its sims ``ros.sitting`` = the learner's updates
   in ``run_dir/checkpoint.pt`` (:func:`resumed_sitting`) unless the config sets it.
 * When ``learner_node`` exits with code 0 (frame budget reached) the other nodes are stopped and the
-  launcher exits with 0.
+  launcher exits with 0. A learner stopped before its budget by a signal not from the launcher
+  (``kill``, SIGTERM from a supervisor) exits with 130 and is handled like a node that died
+  (respawned with ``--respawn``, else the stack stops and the launcher exits with 1).
 
 Across machines (docs/multihost.md) every machine runs ``ppod launch`` with the same config and
 its part of the stack:
@@ -51,6 +53,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ppod_ros.core.config import Config, write_params_file
+from ppod_ros.core.sessions.learner_run import STOPPED_EARLY
 from ppod_ros.core.sessions.peers import format_slots, parse_slots
 from ppod_ros.ros.environment import (
     DEFAULT_DOMAIN_ID,
@@ -86,6 +89,8 @@ def _describe_exit(code: int) -> str:
             return f"killed by {signal.Signals(-code).name} (exit code {code})"
         except ValueError:
             return f"killed by signal {-code}"
+    if code == STOPPED_EARLY:
+        return f"stopped by a signal before its end, exit code {code}"
     return f"exit code {code}"
 
 
@@ -287,7 +292,7 @@ class Launcher:
                     c.finished = True
                     self.say(f"{c.spec.name} finished (frame budget reached): stopping the stack")
                     return 0
-                self.say(f"{c.spec.name} died ({_describe_exit(code)})")
+                self.say(f"{c.spec.name} {'stopped' if code == STOPPED_EARLY else 'died'} ({_describe_exit(code)})")
                 if code == 2:
                     c.finished = True
                     self.say(f"{c.spec.name} could not start (configuration error, see its output): stopping the stack")

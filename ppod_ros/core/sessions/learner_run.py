@@ -29,6 +29,10 @@ if TYPE_CHECKING:
     from ppod_ros.algo.learner import Learner
     from ppod_ros.experiment import Experiment, Log
 
+# a training learner stopped before its end: 128 + SIGINT, the shell's code for a command stopped
+# by Ctrl-C (the learner exits 0 only when its run is over)
+STOPPED_EARLY = 130
+
 
 def replay_numbers(
     statuses: Iterable[tuple[str, Iterable[tuple[str, str]]]], scope: str | None = None
@@ -72,6 +76,14 @@ class LearnerRun:
     @property
     def done(self) -> bool:
         return self.learner.done
+
+    @property
+    def exit_code(self) -> int:
+        """The node's exit code: 0 at the end of the run (frame budget reached, BC's evaluation
+        done) and for inference only, whose end is being stopped; :data:`STOPPED_EARLY` for a run
+        stopped before its end (SIGINT, SIGTERM), so that ``ppod launch`` does not take a learner
+        that was stopped for one that finished."""
+        return 0 if self.inference_only or self.done else STOPPED_EARLY
 
     def _policy(self, n: int, warn: Log) -> Learner | PolicyServer:
         cfg, exp = self.cfg, self.exp
