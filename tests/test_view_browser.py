@@ -295,3 +295,37 @@ def test_a_vector_task_gets_a_state_plot(node_procs, ros_node, ros_domain, brows
     assert t.find_element(By.CSS_SELECTOR, "canvas.states").is_displayed()
     assert not t.find_element(By.CSS_SELECTOR, "canvas.cam").is_displayed()
     assert t.find_element(By.CSS_SELECTOR, ".ep").text == f"ep {answer.message} · t 0"
+
+
+def test_badges_dim_when_the_replay_node_falls_silent(node_procs, ros_node, ros_domain, browser):
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from ppod_ros.ros.runtime import diagnostic_array
+    from ppod_ros.ros.topics import qos
+
+    pub = ros_node.node.create_publisher(DiagnosticArray, "/diagnostics", qos("diagnostics"))
+    values = {"rho": 0.1, "phi": 0.3, "dr_size": 1, "dv_size": 0}
+    values.update({"slot0/state": "replaying", "slot0/source": "dr", "slot0/episode": 7, "slot0/t": 4})
+    view, url = _view(node_procs, ros_domain)
+    browser.get(url)
+
+    def badge():
+        t = _tile(browser, 0)
+        b = t.find_element(By.CSS_SELECTOR, ".badge") if t is not None else None
+        return ("", "", "") if b is None else (b.text, b.get_attribute("data-stale"), b.get_attribute("title"))
+
+    heard = {"n": 0}
+
+    def publishing() -> bool:  # as the replay node does, once a second (here 5 Hz, to be quick)
+        pub.publish(diagnostic_array(ros_node.node, "ppod/replay_node", "serving", values))
+        heard["n"] += 1
+        ros_node.spin(0.2)
+        return badge()[0] == "D_R" and heard["n"] > 10
+
+    poll_until(publishing, 60, lambda: f"env0's badge to read D_R (it reads {badge()})", [view])
+    assert badge()[1] == "" and "slot state replaying" in badge()[2]  # heard: not dimmed
+    poll_until(
+        lambda: badge()[1] == "1", 30, lambda: f"the badge to dim once the replay node is silent: {badge()}", [view]
+    )
+    label, _, title = badge()
+    assert label == "D_R" and "replay_node silent" in title  # its last word, marked as such

@@ -5,6 +5,7 @@
   const $ = (id) => document.getElementById(id);
   const FRAME_HEADER = 15; // <B H I i I: kind, slot, seq, episode uid, t
   const STALE_S = 3.0; // a tile older than this is greyed out
+  const SILENT_S = 5.0; // a node unheard for longer is named silent; the replay node's badges are dimmed
   const MAX_POINTS = 3600;
   const COLORS = ["#1e6fd9", "#c0392b", "#2e8b57", "#8e44ad", "#d35400", "#16a085", "#7f8c8d"];
   const view = (window.ppodView = {
@@ -237,7 +238,7 @@
   }
   function render(st) {
     const L = st.learner || {};
-    const silent = Object.entries(st.nodes || {}).filter(([, d]) => d.age > 5).map(([n, d]) => `${n} silent ${d.age}s`);
+    const silent = Object.entries(st.nodes || {}).filter(([, d]) => d.age > SILENT_S).map(([n, d]) => `${n} silent ${d.age}s`);
     setText($("summary"),
       (L.frames !== undefined ? `frames ${fmt(L.frames)} · ${fmt(L.fps)} fps · updates ${fmt(L.updates)}` : "no learner_node /diagnostics") +
       (silent.length ? " · " + silent.join(", ") : ""));
@@ -251,7 +252,11 @@
       setText(t.badge, b ? b.label : "—");
       setAttr(t.badge, "data-source", b ? b.source : "");
       setAttr(t.badge, "data-episode", b && b.episode !== null ? String(b.episode) : "");
-      setAttr(t.badge, "title", b ? `replay_node: slot state ${b.state}` : "no replay_node /diagnostics for this slot");
+      // the replay node fell silent: its badges are its last word, not what the slots play now
+      const unheard = b && typeof st.badges_age === "number" && st.badges_age > SILENT_S;
+      setAttr(t.badge, "data-stale", unheard ? "1" : "");
+      setAttr(t.badge, "title", !b ? "no replay_node /diagnostics for this slot" :
+        unheard ? `replay_node silent ${st.badges_age}s: the slot's source when last heard` : `replay_node: slot state ${b.state}`);
       setText(t.ep, b && b.episode !== null ? `ep ${b.episode} · t ${b.t}` : info && info.seq ? `ep ${info.episode} · t ${info.t}` : "");
       setText(t.hz, info && info.seq ? `${fmt(info.hz, 2)} Hz` : "");
       const stale = !info || info.age === null || info.age > STALE_S;
