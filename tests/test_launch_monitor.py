@@ -74,3 +74,38 @@ def test_a_terminal_that_goes_away_does_not_stop_the_stack_from_stopping_in_orde
     log = (tmp_path / "logs" / "learner_node.log").read_text()
     assert log.splitlines() == [f"line {i}" for i in range(50)]  # every line reached its log
     assert (tmp_path / "logs" / "sim_node.log").read_text().startswith("up\n")  # then its SIGINT traceback
+
+
+def test_children_die_with_a_killed_launcher(tmp_path):
+    """PR_SET_PDEATHSIG: a launcher killed with SIGKILL (no chance to stop its nodes) takes them along."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    pidfile = tmp_path / "child.pid"
+    child = f"import os, time\nopen({str(pidfile)!r}, 'w').write(str(os.getpid()))\ntime.sleep(120)"
+    script = (
+        "import sys\nfrom ppod_ros.tools import launch\n"
+        f"specs = [launch.NodeSpec('sim_node', 'unused', argv=[sys.executable, '-c', {child!r}])]\n"
+        f"params, logs = {str(tmp_path / 'p.yaml')!r}, {str(tmp_path / 'logs')!r}\n"
+        "launch.Launcher(specs, params, {}, logs, out=sys.stdout).run()\n"
+    )
+    launcher = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.DEVNULL)
+    deadline = time.monotonic() + 60
+    while not (pidfile.exists() and pidfile.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    pid = int(pidfile.read_text())
+    launcher.send_signal(signal.SIGKILL)
+    launcher.wait(10)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        try:  # gone, or a zombie not yet reaped by whoever adopted it
+            if open(f"/proc/{pid}/stat").read().split()[2] == "Z":
+                break
+        except OSError:
+            break
+        time.sleep(0.05)
+    else:
+        os.kill(pid, signal.SIGKILL)
+        raise AssertionError("the node outlived its killed launcher")

@@ -49,6 +49,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -73,14 +74,26 @@ ROLES = ("sim", "replay", "learner", "discovery")
 DEFAULT_ROLES = ("sim", "replay", "learner")
 
 
-def _set_pdeathsig() -> None:  # runs in the child between fork and exec
+def _die_with_parent() -> Callable[[], None] | None:
+    """The ``preexec_fn`` that gives a child SIGTERM when the launcher dies (``PR_SET_PDEATHSIG``),
+    or None where there is no ``prctl``. libc is loaded here, in the launcher: the function that
+    runs in the child, between fork and exec while the launcher's reader threads are alive, only
+    makes the one call, imports nothing and loads nothing. A launcher that died before the call
+    is caught by the parent's pid."""
     try:
         import ctypes
 
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except Exception:  # noqa: BLE001 - best effort, not on every platform
-        pass
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):  # not Linux: best effort
+        return None
+    parent = os.getpid()
+
+    def in_child() -> None:
+        prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        if os.getppid() != parent:  # the launcher is already gone
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    return in_child
 
 
 def _describe_exit(code: int) -> str:
@@ -143,6 +156,7 @@ class Launcher:
         self._lock = threading.Lock()
         self._out_gone = False
         self._stop = threading.Event()
+        self._in_child = _die_with_parent()  # made here, in the thread that starts the children
         self.width = max(len(s.name) for s in specs)
 
     # -- output -----------------------------------------------------------------------------
@@ -218,7 +232,7 @@ class Launcher:
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
             start_new_session=True,
-            preexec_fn=_set_pdeathsig,
+            preexec_fn=self._in_child,
         )
         child.restart_at = None
         child.reader = threading.Thread(target=self._pump, args=(child, child.proc), daemon=True)
