@@ -14,6 +14,7 @@ from ppod_ros.core.protocol import ActionMsg, StepMsg
 from ppod_ros.core.sessions.learner_batch import BatchSession, silence_diagnosis
 
 WAIT = 0.01
+NEVER = {"update_timeout": 0.0, "unheard_timeout": 0.0}  # no slot is ever left out
 
 
 class FakePort:
@@ -75,7 +76,7 @@ def step(ep, t, done=False):
 def session(n=2, wait=WAIT, learner=None):
     learner = learner if learner is not None else FakeLearner()
     port = FakePort()
-    return BatchSession(learner, n, wait, port, now=0.0), learner, port
+    return BatchSession(learner, n, wait, port, now=0.0, **NEVER), learner, port
 
 
 def start_all(s, n, now=0.0):
@@ -286,7 +287,7 @@ def obs_step(env, ep, t):
 def test_real_learner_held_slot_is_not_awaited_until_the_update():
     learner, env = real_learner(2, 3)
     port = FakePort()
-    s = BatchSession(learner, 2, WAIT, port, now=0.0)
+    s = BatchSession(learner, 2, WAIT, port, now=0.0, **NEVER)
     s.offer(0, obs_step(env, 1, 0), 0.0)
     s.offer(1, obs_step(env, 2, 0), 0.0)
     s.flush(0.01)
@@ -313,7 +314,7 @@ def test_real_learner_held_slot_is_not_awaited_until_the_update():
 def test_real_learner_rejected_step_is_welcome_again():
     learner, env = real_learner(1, 64)
     port = FakePort()
-    s = BatchSession(learner, 1, WAIT, port, now=0.0)
+    s = BatchSession(learner, 1, WAIT, port, now=0.0, **NEVER)
     s.offer(0, obs_step(env, 5, 0), 0.0)
     s.offer(0, obs_step(env, 5, 3), 1.0)  # does not follow (5, 0): the learner rejects it
     s.offer(0, obs_step(env, 5, 3), 2.0)
@@ -329,7 +330,7 @@ def test_real_learner_start_sent_to_a_held_slot_replaces_the_held_step():
     count as received (its re-sends would be taken for duplicates of an answer that never comes)."""
     learner, env = real_learner(2, 2)
     port = FakePort()
-    s = BatchSession(learner, 2, 0.0, port, now=0.0)
+    s = BatchSession(learner, 2, 0.0, port, now=0.0, **NEVER)
     for t in range(3):  # slot 0 fills (2 rows) and its t = 2 is held
         s.offer(0, obs_step(env, 1, t), float(t))
     assert 0 in learner.held
@@ -365,7 +366,7 @@ def test_real_learner_start_on_a_full_slot_after_a_restart_is_held_not_a_crash()
 def test_real_learner_updates_without_a_slot_silent_for_update_timeout():
     learner, env = real_learner(2, 3)
     port = FakePort()
-    s = BatchSession(learner, 2, WAIT, port, now=0.0, update_timeout=5.0)
+    s = BatchSession(learner, 2, WAIT, port, now=0.0, update_timeout=5.0, unheard_timeout=0.0)
     s.offer(0, obs_step(env, 1, 0), 0.0)
     s.offer(1, obs_step(env, 2, 0), 0.0)  # slot 1's source dies after its first step
     for t in (1, 2, 3):
@@ -378,7 +379,7 @@ def test_real_learner_updates_without_a_slot_silent_for_update_timeout():
     assert s.awaited_slots == {0}  # the silent slot is not waited for in the batches after
     assert s.tick(6.0) == []  # nothing held: nothing to do
     learner, env = real_learner(2, 3)
-    never = BatchSession(learner, 2, WAIT, FakePort(), now=0.0)  # update_timeout 0: wait for every slot
+    never = BatchSession(learner, 2, WAIT, FakePort(), now=0.0, **NEVER)  # update_timeout 0: wait for every slot
     never.offer(0, obs_step(env, 1, 0), 0.0)
     never.offer(1, obs_step(env, 2, 0), 0.0)
     for t in (1, 2, 3):
@@ -419,7 +420,7 @@ def test_a_slot_never_heard_is_left_out_after_unheard_timeout():
     assert s.tick(29.9) == [] and learner.updates == 0 and s.unheard(29.9) == [1]
     assert s.tick(30.0) == [1, 2] and learner.updates == 1 and not learner.held
     learner, env = real_learner(2, 3)
-    forever = BatchSession(learner, 2, WAIT, FakePort(), now=0.0, update_timeout=5.0)  # unheard_timeout 0
+    forever = BatchSession(learner, 2, WAIT, FakePort(), now=0.0, update_timeout=5.0, unheard_timeout=0.0)
     for t in range(4):
         forever.offer(0, obs_step(env, 1, t), float(t))
         forever.flush(t + 0.01)

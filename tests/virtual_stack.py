@@ -50,7 +50,15 @@ class VirtualStack:
             now=0.0,
         )
         self.learner = exp.learner(n, logger=lambda text: self.logs.append(("learner", "warning", text)))
-        self.batch = BatchSession(self.learner, n, ros.batch_wait, _BatchPort(self), now=0.0)
+        self.batch = BatchSession(
+            self.learner,
+            n,
+            ros.batch_wait,
+            _BatchPort(self),
+            now=0.0,
+            update_timeout=ros.update_timeout,  # inert: the bus never ticks (no slot falls silent here)
+            unheard_timeout=ros.unheard_timeout,
+        )
         self._flush_at: float | None = None
         self._pending_reset: dict[int, int] = {}
         self._next_tick = 0.0

@@ -127,14 +127,16 @@ class BatchSession:
         batch_wait: float,
         out: BatchPort,
         now: float,
-        update_timeout: float = 0.0,
-        unheard_timeout: float = 0.0,
+        *,
+        update_timeout: float,
+        unheard_timeout: float,
     ):
         """``now``: the session's start, for ``steps_per_s`` (and the throughput clock before the first step).
         ``update_timeout``: seconds of silence after which a slot heard before no longer holds the
         update (0: never, and no slot is ever left out). ``unheard_timeout``: seconds from ``now``
         for which a slot never heard holds it (0: for ever): a sim that starts late is waited for,
-        not dropped from the first update (see :meth:`unheard`)."""
+        not dropped from the first update (see :meth:`unheard`). Both are the node's
+        ``ros.update_timeout`` and ``ros.unheard_timeout``: no default here, the config has one."""
         self.learner = learner
         self.num_slots = int(num_slots)
         self.batch_wait = float(batch_wait)
