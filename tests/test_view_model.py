@@ -442,6 +442,60 @@ def test_capture_from_the_model_suspends_the_teleop_of_its_slot(tmp_path):
     assert port.twists[-1] == (1.0, 0.0) and m.capture_client == 3
 
 
+def test_a_capture_that_starts_holds_no_lock_while_its_runner_is_built(tmp_path):
+    """Building the runner takes about a second (its own rclpy context): the pages, the tele-op and
+    the node's ticks go on meanwhile; the key pressed during it is the command the capture holds."""
+    import threading
+
+    building, go = threading.Event(), threading.Event()
+    runners: list[_Runner] = []
+
+    def slow_factory(writer, slot, keys):
+        building.set()
+        assert go.wait(10)
+        runners.append(_Runner(writer, slot, keys))
+        return runners[-1]
+
+    ctl = CaptureController(tmp_path / "demos", slow_factory, "toy", timeout=30.0)
+    m = ViewModel(capture=ctl)
+    m.teleop.drivable = {0}
+    answers: list = []
+    page = threading.Thread(
+        target=lambda: answers.append(m.command(1, {"type": "capture", "action": "start", "slot": 0}, 0.0))
+    )
+    page.start()
+    assert building.wait(10)
+    # meanwhile (each of these would wait on the lock if the start held it)
+    assert m.snapshot(0.1, -1)[0]["capture"]["state"] == "starting"
+    assert m.command(1, {"type": "key", "slot": 0, "key": "i"}, 0.1) is None  # the tele-op still drives the slot
+    assert m.tick(0.2) == [(0, 1.0, 0.0)]
+    again = m.command(2, {"type": "capture", "action": "start", "slot": 0}, 0.2)
+    assert again["type"] == "error" and "a capture is starting" in again["text"]
+    go.set()
+    page.join(10)
+    assert answers == [{"type": "ok", "text": "capture start"}] and ctl.state == RUNNING
+    assert m.tick(0.5) == []  # the capture drives the slot now...
+    runners[-1].capture.on_reset_answer(True, "5", 0.5)
+    m.tick(0.6)
+    assert runners[-1].port.twists[-1] == (1.0, 0.0)  # ...with the command pressed while it started
+
+
+def test_a_capture_whose_runner_fails_or_outlives_the_view_goes_back_to_idle(tmp_path):
+    def broken(writer, slot, keys):
+        raise RuntimeError("no context")
+
+    m = ViewModel(capture=CaptureController(tmp_path / "demos", broken, "toy", timeout=30.0))
+    m.teleop.drivable = {0}
+    ans = m.command(1, {"type": "capture", "action": "start", "slot": 0}, 0.0)
+    assert ans["type"] == "error" and "no context" in ans["text"] and m.capture.state == IDLE
+    assert m.command(1, {"type": "capture", "action": "start", "slot": "x"}, 0.0)["type"] == "error"
+    ctl, runners = _controller(tmp_path)
+    assert ctl.reserve(0) is None
+    built = ctl.build()
+    ctl.close()  # the view stops while the runner is built
+    assert "the view is stopping" in ctl.install(built, 1.0, (0.0, 0.0)) and built.closed and ctl.state == IDLE
+
+
 # -- the page's assets ------------------------------------------------------------------------------------
 def test_page_assets_are_local():
     from ppod_ros.tools.view.web import STATIC_DIR

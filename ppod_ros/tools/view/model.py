@@ -532,7 +532,7 @@ class CaptureRunner(Protocol):
 #: (writer, slot, keys) -> runner; ``keys()`` returns the page's keys since the last call
 RunnerFactory = Callable[[DemoWriter, int, Callable[[], str]], CaptureRunner]
 
-IDLE, RUNNING, REVIEW = "idle", "running", "review"
+IDLE, STARTING, RUNNING, REVIEW = "idle", "starting", "running", "review"
 REVIEW_DIR = ".review"
 
 
@@ -571,6 +571,8 @@ class CaptureController:
         self.lines: deque[str] = deque(maxlen=50)
         self._keys: deque[str] = deque(maxlen=64)
         self._log = log
+        self._pending: tuple[int, DemoWriter] | None = None  # the slot and writer of a capture starting
+        self._closed = False
 
     @property
     def enabled(self) -> bool:
@@ -593,12 +595,20 @@ class CaptureController:
 
     def start(self, slot: int, now: float, twist: tuple[float, float] = (0.0, 0.0)) -> str | None:
         """Begin a capture on ``slot``, holding ``twist`` (the command the slot was driven with: the
-        robot keeps going when recording starts); None if started, else why not."""
+        robot keeps going when recording starts); None if started, else why not. In three steps,
+        so that a caller with a lock can leave it for the slow middle one (:class:`ViewModel`):
+        :meth:`reserve`, :meth:`build`, :meth:`install`."""
+        why = self.reserve(slot)
+        return why if why is not None else self.install(self.build(), now, twist)
+
+    def reserve(self, slot: int) -> str | None:
+        """The checks and the writer (``out_dir`` must take bags before the episode is driven, or
+        it would be lost at its end); the state is then ``starting``. None, else why not."""
         if not self.enabled:
             return "capture needs `ppod view --config CONFIG --out DIR`"
         if self.state != IDLE:
             return f"a capture is {self.state} (slot {self.slot}): stop, keep or discard it first"
-        assert self.out_dir is not None and self.factory is not None
+        assert self.out_dir is not None
         writer = DemoWriter(
             self.out_dir / REVIEW_DIR,
             self.task,
@@ -607,14 +617,35 @@ class CaptureController:
             meta=self.meta,
         )
         try:
-            writer.prepare()  # before the episode is driven: it must not be lost at its end
+            writer.prepare()
         except OSError as exc:
             return f"cannot write demonstrations to {self.out_dir}: {exc}"
+        self._pending = (int(slot), writer)
+        self.slot, self.state, self.episode, self.staged = int(slot), STARTING, None, None
+        return None
+
+    def build(self) -> CaptureRunner | Exception:
+        """The runner of the reserved capture (its own rclpy context and node: about a second),
+        or the exception that stopped it. Touches nothing a page reads: needs no lock."""
+        assert self._pending is not None and self.factory is not None
+        slot, writer = self._pending
         try:
-            self.runner = self.factory(writer, int(slot), self._drain_keys)
+            return self.factory(writer, slot, self._drain_keys)
         except Exception as exc:  # noqa: BLE001 - reported to the page, the view goes on
-            return f"cannot start a capture on slot {slot}: {exc}"
-        self.slot, self.state, self.episode, self.staged = int(slot), RUNNING, None, None
+            return exc
+
+    def install(self, built: CaptureRunner | Exception, now: float, twist: tuple[float, float]) -> str | None:
+        """Run what :meth:`build` gave (state ``running``), or go back to ``idle`` and say why."""
+        assert self._pending is not None
+        slot, _ = self._pending
+        self._pending = None
+        if self._closed and not isinstance(built, Exception):
+            built.close()  # the view stopped while the runner was built
+            built = RuntimeError("the view is stopping")
+        if isinstance(built, Exception):
+            self.state, self.slot = IDLE, None
+            return f"cannot start a capture on slot {slot}: {built}"
+        self.runner, self.state = built, RUNNING
         self._keys.clear()
         self.runner.capture.twist = (float(twist[0]), float(twist[1]))
         self.runner.capture.start(now, self.timeout)
@@ -707,6 +738,7 @@ class CaptureController:
                 self.runner = None
 
     def close(self) -> None:
+        self._closed = True
         self._close_runner()
 
     def snapshot(self) -> dict:
@@ -767,6 +799,8 @@ class ViewModel:
             self.bad_commands += 1
             return {"type": "error", "text": "a command is a JSON object"}
         kind = msg.get("type")
+        if kind == "capture" and msg.get("action") == "start":
+            return self._capture_start(client, msg, now)
         with self.lock:
             self.teleop.heard(client, now)  # any message: the page is there
             try:
@@ -803,20 +837,38 @@ class ViewModel:
         why = self.teleop.key(client, slot, key, now)
         return None if why is None else {"type": "error", "text": why}
 
-    def _capture(self, client: int, msg: dict, now: float) -> dict | None:
-        action = msg.get("action")
-        if action == "start":
-            slot = int(msg["slot"])
+    def _capture_start(self, client: int, msg: dict, now: float) -> dict | None:
+        """Start a capture without holding the lock while its runner is built (about a second:
+        every page and the node's thread would wait): checked and reserved under the lock, built
+        outside it, installed under it. The slot stays with the tele-op until then."""
+        with self.lock:
+            self.teleop.heard(client, now)
+            try:
+                slot = int(msg["slot"])
+            except (TypeError, ValueError, KeyError) as exc:
+                self.bad_commands += 1
+                return {"type": "error", "text": f"bad capture command: {exc}"}
             if slot not in self.teleop.drivable:
                 return {"type": "error", "text": f"slot {slot} is not a realtime sim_node slot: cannot capture"}
-            d = self.teleop.drives.get(slot)
+            why = self.capture.reserve(slot)
+            if why is not None:
+                return {"type": "error", "text": why}
+        built = self.capture.build()
+        with self.lock:
+            d = self.teleop.drives.get(slot)  # the command the slot is driven with now
             held = (d.linear, d.angular) if d is not None and not d.released else (0.0, 0.0)
-            why = self.capture.start(slot, now, held)
-            if why is None:  # the held command moves into the capture session; after it, a new key
-                self.teleop.suspended = {slot}
-                self.teleop.drives.pop(slot, None)
-                self.capture_client = client
-        elif action == "stop":
+            why = self.capture.install(built, now, held)
+            if why is not None:
+                return {"type": "error", "text": why}
+            # the held command moves into the capture session; after it, a new key
+            self.teleop.suspended = {slot}
+            self.teleop.drives.pop(slot, None)
+            self.capture_client = client
+            return {"type": "ok", "text": "capture start"}
+
+    def _capture(self, client: int, msg: dict, now: float) -> dict | None:
+        action = msg.get("action")
+        if action == "stop":
             why = self.capture.stop()
         elif action == "keep":
             why = self.capture.keep()

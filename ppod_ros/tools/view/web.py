@@ -171,7 +171,11 @@ class WebServer:
                         cmd = json.loads(m.data)
                     except (ValueError, RecursionError):  # RecursionError: '[' nested 16,000 deep
                         cmd = None
-                    answer = self.model.command(client, cmd, time.monotonic())
+                    if isinstance(cmd, dict) and cmd.get("type") == "capture" and cmd.get("action") == "start":
+                        # builds the capture's rclpy context (about a second): not on the loop that serves every page
+                        answer = await asyncio.to_thread(self.model.command, client, cmd, time.monotonic())
+                    else:
+                        answer = self.model.command(client, cmd, time.monotonic())
                 elif m.type == WSMsgType.BINARY:
                     answer = {"type": "error", "text": "commands are JSON text"}
                 else:

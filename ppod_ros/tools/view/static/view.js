@@ -306,6 +306,7 @@
   function renderCapture(cap) {
     const on = cap.enabled;
     setText($("cap-state"), !on ? "capture off: run ppod view --config CONFIG --out DIR" :
+      cap.state === "starting" ? `starting a capture on ${view.prefix || "env"}${cap.slot}…` :
       cap.state === "running" ? `recording ${view.prefix || "env"}${cap.slot} (${cap.session_state}, t ${fmt(cap.t)})` :
       cap.state === "review" ? `review: ${cap.episode && cap.episode.steps !== undefined ? cap.episode.steps + " steps, return " + fmt(cap.episode["return"]) + (cap.episode.success ? ", success" : ", failure") : ""}` :
       `idle (kept ${cap.kept ? cap.kept.length : 0}) → ${cap.out_dir || ""}`);
