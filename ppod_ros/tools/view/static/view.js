@@ -61,6 +61,8 @@
     const m = shown.get(el) || {};
     if (m.html !== html) { el.innerHTML = html; m.html = html; shown.set(el, m); }
   }
+  // names from the ROS graph are not trusted markup (a DDS participant that is no ROS node need not follow ROS naming)
+  const esc = (s) => String(s).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[c]);
   function setAttr(el, name, value) {
     if (el.getAttribute(name) !== value) el.setAttribute(name, value);
   }
@@ -75,7 +77,7 @@
     el.dataset.frames = "0";
     el.innerHTML =
       `<canvas class="cam" width="64" height="64" hidden></canvas><canvas class="states" width="150" height="150" hidden></canvas>` +
-      `<div class="cap"><b>${view.prefix || "env"}${slot}</b><span class="badge" data-source="">—</span>` +
+      `<div class="cap"><b>${esc(view.prefix || "env")}${slot}</b><span class="badge" data-source="">—</span>` +
       `<span class="hz"></span></div><div class="ep"></div>`;
     el.addEventListener("click", () => select(slot));
     t = { el, cam: el.querySelector("canvas.cam"), canvas: el.querySelector("canvas.states"), badge: el.querySelector(".badge"),
@@ -321,14 +323,14 @@
     const key = JSON.stringify([g.nodes, g.topics, g.probe, g.probe_hz]);
     if (key === lastGraph) return;
     lastGraph = key;
-    $("nodes").innerHTML = (g.nodes || []).map((n) => `<li>${n}</li>`).join("");
+    $("nodes").innerHTML = (g.nodes || []).map((n) => `<li>${esc(n)}</li>`).join("");
     const body = $("topics").querySelector("tbody");
     body.innerHTML = "";
     for (const t of g.topics || []) {
       const tr = document.createElement("tr");
       const probed = t.name === g.probe;
       tr.className = probed ? "probe" : "";
-      tr.innerHTML = `<td>${t.name}</td><td>${t.types.join(", ")}</td><td>${t.publishers}</td><td>${t.subscribers}</td>` +
+      tr.innerHTML = `<td>${esc(t.name)}</td><td>${esc(t.types.join(", "))}</td><td>${esc(t.publishers)}</td><td>${esc(t.subscribers)}</td>` +
         `<td>${probed ? (g.probe_hz === null ? "…" : fmt(g.probe_hz, 3)) : ""}</td>`;
       tr.addEventListener("click", () => send({ type: "probe", topic: probed ? null : t.name }));
       body.appendChild(tr);
