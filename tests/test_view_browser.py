@@ -329,3 +329,24 @@ def test_badges_dim_when_the_replay_node_falls_silent(node_procs, ros_node, ros_
     )
     label, _, title = badge()
     assert label == "D_R" and "replay_node silent" in title  # its last word, marked as such
+
+
+def test_names_from_the_graph_are_shown_as_text_not_markup(browser):
+    """The node and topic panel: a name is not markup (a DDS participant need not follow ROS naming)."""
+    from ppod_ros.tools.view.model import ViewModel
+    from ppod_ros.tools.view.web import WebServer
+
+    model = ViewModel(info={"slot_prefix": "env"})
+    evil = '/x<img src=nowhere id=evil onerror="document.title=1">'
+    model.graph.nodes = [evil]
+    model.graph.topics = [{"name": evil, "types": ["<b id=bold>t</b>"], "publishers": 1, "subscribers": 0}]
+    server = WebServer(model, "127.0.0.1", 0, state_period=0.05, frame_period=0.02)
+    server.start()
+    try:
+        browser.get(f"http://127.0.0.1:{server.port}/")
+        poll_until(lambda: evil in browser.find_element(By.ID, "nodes").text, 30, "the node list")
+        topics = browser.find_element(By.ID, "topics").text
+        assert evil in topics and "<b id=bold>t</b>" in topics
+        assert not browser.find_elements(By.ID, "evil") and not browser.find_elements(By.ID, "bold")
+    finally:
+        server.stop()
