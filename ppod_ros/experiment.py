@@ -235,6 +235,11 @@ class Experiment:
         if resume:
             self.log(f"resume: nothing saved in {directory} yet, starting from the demonstrations")
         store = ReplayStore(replay, seed=cfg.seed)
+        if self.algo.bc_on_replays and replay.phi > 0:
+            self.log(
+                f"note: {self.algo.name} with replay.phi {replay.phi:g}: D_V's failures are replayed and "
+                f"cloned too (the paper's PPO+BC replays the demonstrations only: --set replay.phi=0)"
+            )
         if self.algo.loads_demos:
             for ep in self.demos():
                 store.add_demo(ep)

@@ -157,6 +157,16 @@ def test_an_algorithm_that_learns_from_demos_refuses_to_start_without_usable_one
             exp.learner(1)
 
 
+def test_ppo_bc_with_a_value_buffer_says_that_it_clones_failures_too(tmp_path):
+    lines: list[str] = []
+    build(_cfg(tmp_path, "ppo_bc", "replay.phi=0.3"), log=lines.append).store()
+    assert any("D_V's failures are replayed and cloned too" in line for line in lines), lines
+    lines.clear()
+    build(_cfg(tmp_path, "ppo_bc", "replay.phi=0"), log=lines.append).store()
+    build(_cfg(tmp_path, "ppod", "replay.phi=0.3"), log=lines.append).store()
+    assert not any("cloned" in line for line in lines), lines
+
+
 def test_vanilla_ppo_runs_without_demos(tmp_path):
     cfg = load_config(CONFIG, ["algo=ppo", f"run_dir={tmp_path}", "demo_dir=", "total_frames=512", *SMALL[:4]])
     assert train(cfg)["frames"] == 512

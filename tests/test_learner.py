@@ -105,6 +105,23 @@ def test_learner_stores_executed_action_not_its_own_choice():
     assert learner.storage.rewards[0, 0] == 0.5
 
 
+def test_a_live_action_is_never_published_with_the_replay_mark():
+    """logp 0 marks a replayed step; a policy certain of its action (a float32 log-prob of 0) still
+    publishes a negative one, so its live steps are not taken for replayed ones."""
+    cfg = corridor_cfg(num_envs=1)
+    env = gym.make("ppod_ros/Corridor-v0")
+    learner = make_learner(cfg, env, 1)
+    with torch.no_grad():
+        head = learner.model.policy_head
+        head.weight.zero_()
+        head.bias.copy_(torch.tensor([0.0] + [40.0] + [0.0] * (head.bias.numel() - 2)))  # a gap of 40
+    obs = np.eye(env.observation_space.shape[0], dtype=np.float32)[0]
+    a = learner.act({0: StepMsg(episode=5, t=0, obs=obs)})[0]
+    assert a.action[0] == 1.0 and a.logp < 0.0 and a.logp == pytest.approx(0.0, abs=1e-29)
+    learner.act({0: StepMsg(episode=5, t=1, obs=obs, action=a.action, logp=a.logp)})
+    assert learner.storage.logps[0, 0] < 0.0  # stored as the live step it is
+
+
 def test_step_that_does_not_follow_is_dropped():
     cfg = corridor_cfg(num_envs=1)
     env = gym.make("ppod_ros/Corridor-v0")

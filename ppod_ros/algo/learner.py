@@ -36,6 +36,12 @@ from ppod_ros.algo.storage import RolloutStorage
 from ppod_ros.core.config import ModelConfig, PPOConfig
 from ppod_ros.core.protocol import ActionMsg, StepMsg
 
+# A behaviour log-prob of exactly 0 marks a replayed step (PPO+BC's mask, the live / replayed split
+# of the update's statistics). A confident categorical can give a live action a float32 log-prob of
+# 0 (a logit gap of about 17 or more): the learner publishes at most this for its own actions,
+# which changes no ratio.
+LIVE_LOGP_MAX = -1e-30
+
 
 @dataclass
 class _Pending:
@@ -276,7 +282,7 @@ class Learner:
             episode=msg.episode,
             t=msg.t,
             action=action.numpy().astype(np.float64).reshape(-1),
-            logp=float(logp),
+            logp=min(float(logp), LIVE_LOGP_MAX),
             value=float(value),
         )
 
