@@ -15,7 +15,7 @@ from ppod_ros.algo.sources import Coordinator
 from ppod_ros.core.config import ReplayConfig
 from ppod_ros.core.episode import Episode
 from ppod_ros.core.protocol import ActionMsg, StepMsg
-from ppod_ros.core.sessions.replay_slots import RESET_TIMEOUT, ReplaySession, SavePolicy
+from ppod_ros.core.sessions.replay_slots import RESET_TIMEOUT, WARN_INTERVAL, ReplaySession, SavePolicy
 
 LOST, SLOT, RESEND = 15.0, 60.0, 2.0
 UID = 1234
@@ -419,13 +419,44 @@ def test_reset_waits_for_the_service_and_retries_failures():
     sess.tick(1.2)
     assert sess.state(0) == "resetting" and port.resets == [0]
     sess.on_reset_answer(0, False, "env crashed", 1.3)
-    assert sess.state(0) == "waiting_sim" and any("env crashed" in w for w in warnings(port))
+    assert sess.state(0) == "waiting_sim" and any("env crashed" in w and "again in 0.5 s" in w for w in warnings(port))
     sess.tick(1.4)
-    sess.on_reset_answer(0, True, "not a uid", 1.5)
-    assert sess.state(0) == "waiting_sim" and any(lv == "error" for lv, _ in port.logs)
-    sess.tick(1.6)
-    sess.on_reset_answer(0, True, str(UID), 1.7)
-    assert sess.state(0) == "live" and port.resets == [0, 0, 0]
+    sess.tick(1.79)
+    assert port.resets == [0]  # a refusal is not asked again at once
+    sess.tick(1.81)
+    assert sess.state(0) == "resetting" and port.resets == [0, 0]
+    sess.on_reset_answer(0, True, "not a uid", 1.9)
+    assert sess.state(0) == "waiting_sim" and sess._slots[0].retry_at == pytest.approx(2.9)  # twice the wait
+    sess.tick(2.89)
+    assert port.resets == [0, 0]
+    sess.tick(2.91)
+    sess.on_reset_answer(0, True, str(UID), 3.0)
+    assert sess.state(0) == "live" and port.resets == [0, 0, 0] and sess._slots[0].reset_refusals == 0
+    assert sess.stats()["session/reset_failures"] == 2
+
+
+def test_a_simulator_that_refuses_every_reset_is_asked_less_and_less_and_logged_sparingly():
+    sess, _, _, port = make()
+    sess.learner_present()
+    t, asked = 1.0, []
+    while t < 120.0:
+        sess.tick(t)
+        if sess.state(0) == "resetting":
+            asked.append(t)
+            sess.on_reset_answer(0, False, "physics server lost", t)
+        t = round(t + 0.1, 1)
+    gaps = np.diff(asked)
+    assert len(asked) < 35 and gaps.max() == pytest.approx(RESET_TIMEOUT, abs=0.11)  # not 10 a second
+    assert len([w for w in warnings(port) if "physics server lost" in w]) <= 120 / WARN_INTERVAL + 1
+
+
+def test_the_reset_timeout_does_not_overflow_after_very_many_tries():
+    sess, _, _, port = make()
+    sess.learner_present()
+    sess.tick(1.0)
+    sess._slots[0].reset_tries = 5000  # a listed service that never answers, for hours
+    sess.tick(1.0 + RESET_TIMEOUT + 0.01)  # an OverflowError before
+    assert sess.state(0) == "waiting_sim" and port.cancelled == [0]
 
 
 # -- liveness ------------------------------------------------------------------------------------
@@ -481,7 +512,6 @@ def test_a_learner_that_never_answers_still_ends_the_episode_after_slot_timeout(
 
 
 def test_lost_source_warnings_are_throttled():
-    from ppod_ros.core.sessions.replay_slots import WARN_INTERVAL
 
     n = 5
     sess, coord, _, port = make(num_slots=n)

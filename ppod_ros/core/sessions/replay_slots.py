@@ -36,7 +36,10 @@ States of one slot and why each transition exists::
   ``reset_timeout``: an answer is lost whenever the server has not yet matched a new client's
   response reader ("failed to send response (timeout)" in the simulator's log), which is the rule
   right after either side (re)started, so a short first wait is what keeps restarts quick, while
-  the doubling keeps a slow but healthy simulator from being asked again and again;
+  the doubling keeps a slow but healthy simulator from being asked again and again. A refusal
+  (``ok`` false, or no uid) is asked again after a wait that doubles the same way with each
+  refusal in a row (a simulator whose every reset fails is not asked ten times a second), and its
+  warnings are throttled;
 * ``resetting`` -> ``live``: the answer carries the episode uid; steps and answers that overtook it
   (different writers, different topics) were stashed and are replayed in ``t`` order;
 * ``live`` -> next: the learner's answer to the terminal step carries ``V(s_T)``, so only that
@@ -234,6 +237,8 @@ class _Slot:
     last_pub: StepMsg | None = None  # the replayed step served last (re-sent until answered)
     last_pub_time: float = 0.0
     reset_tries: int = 0  # consecutive reset requests without an answer (their time-out doubles)
+    reset_refusals: int = 0  # consecutive resets the simulator refused (the wait before the next doubles)
+    retry_at: float = 0.0  # no reset is asked before this (after a refusal)
 
 
 class ReplaySession:
@@ -377,18 +382,14 @@ class ReplaySession:
             return  # cancelled (timed out) meanwhile
         s.reset_tries = 0
         if not ok:
-            self.counts["reset_failures"] += 1
-            self.out.log("warning", f"slot {slot}: the simulator could not start an episode: {message}")
-            s.state = "waiting_sim"
-            s.since = now
+            self._refused(s, f"the simulator could not start an episode: {message}", now)
             return
         try:
             uid = int(message)
         except ValueError:
-            self.counts["reset_failures"] += 1
-            self.out.log("error", f"slot {slot}: reset answered '{message}', not an episode uid")
-            s.state = "waiting_sim"
+            self._refused(s, f"reset answered '{message}', not an episode uid", now)
             return
+        s.reset_refusals = 0
         s.uid = uid
         s.state = "live"
         s.since = s.last_heard = s.last_progress = now
@@ -405,7 +406,8 @@ class ReplaySession:
         (not after ``lost_timeout``) and a new one is asked of the new simulator at once, with the
         first try's short time-out. A replayed episode goes on: it does not involve the simulator."""
         s = self._slots[slot]
-        s.reset_tries = 0
+        s.reset_tries = s.reset_refusals = 0
+        s.retry_at = now  # a new simulator: no wait left over from the old one's refusals
         self.counts["source_restarts"] += 1
         if s.state in ("resetting", "waiting_sim"):
             if s.state == "resetting":
@@ -431,9 +433,10 @@ class ReplaySession:
             if s.state == "idle":
                 self._begin(s, now)
             elif s.state == "waiting_sim":
-                self._try_reset(s, now)
+                if now >= s.retry_at:
+                    self._try_reset(s, now)
             elif s.state == "resetting":
-                timeout = min(self.reset_timeout, FIRST_RESET_TIMEOUT * 2**s.reset_tries)
+                timeout = min(self.reset_timeout, FIRST_RESET_TIMEOUT * 2 ** min(s.reset_tries, 16))
                 if now - s.since > timeout:
                     s.reset_tries += 1
                     self.out.cancel_reset(s.index)
@@ -511,6 +514,16 @@ class ReplaySession:
         step = r.start()
         self.coord.observe_step(s.index, step)
         self._serve(s, step, now)
+
+    def _refused(self, s: _Slot, why: str, now: float) -> None:
+        """The simulator answered the reset without an episode: asked again after a wait that doubles
+        with each refusal in a row, up to ``reset_timeout`` (a simulator whose every reset fails
+        must not be asked ten times a second, nor flood the log)."""
+        self.counts["reset_failures"] += 1
+        wait = min(self.reset_timeout, FIRST_RESET_TIMEOUT * 2 ** min(s.reset_refusals, 16))
+        s.reset_refusals += 1
+        s.state, s.since, s.retry_at = "waiting_sim", now, now + wait
+        self._warn_throttled("reset_refused", f"slot {s.index}: {why}; asked again in {wait:.1f} s", now)
 
     def _try_reset(self, s: _Slot, now: float) -> None:
         # State first: the port may answer from within request_reset.
