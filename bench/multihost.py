@@ -42,7 +42,7 @@ sys.path.insert(0, str(REPO / "bench"))
 
 from arena_throughput import load, steady_fps  # noqa: E402
 
-from ppod_ros.ros.environment import ros_environment  # noqa: E402
+from ppod_ros.ros.environment import apply_ros_defaults, ros_environment  # noqa: E402
 from ppod_ros.tools import netns  # noqa: E402
 
 DOMAIN_ID = 143
@@ -170,6 +170,7 @@ def _echo(shape: list[int]) -> None:
     from sensor_msgs.msg import Image
     from std_msgs.msg import Float64MultiArray
 
+    apply_ros_defaults()  # the parent's environment decides (SUBNET only inside its namespaces)
     rclpy.init()
     node = rclpy.create_node("mh_echo")
     pub = node.create_publisher(Float64MultiArray, "mh/action", 10)
@@ -189,6 +190,7 @@ def _ping(shape: list[int], count: int) -> None:
     from sensor_msgs.msg import Image
     from std_msgs.msg import Float64MultiArray
 
+    apply_ros_defaults()
     rclpy.init()
     node = rclpy.create_node("mh_ping")
     got: list[float] = []

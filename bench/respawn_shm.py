@@ -35,7 +35,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ppod_ros.ros.environment import SHM_DIR, cleanup_shm, effective_domain_id, ros_environment, shm_files  # noqa: E402
+from ppod_ros.ros.environment import (  # noqa: E402
+    SHM_DIR,
+    apply_ros_defaults,
+    cleanup_shm,
+    effective_domain_id,
+    ros_environment,
+    shm_files,
+)
 
 HEARD = "SINK-HEARD-A-STEP"
 PORT_BASE, DOMAIN_GAIN = 7400, 250  # RTPS port numbers: a domain's are PORT_BASE + DOMAIN_GAIN * id + 0..249
@@ -82,6 +89,7 @@ def _role(role: str, slots: int, size: int, hold: bool) -> None:
 
     from ppod_ros.ros.topics import qos
 
+    apply_ros_defaults()
     rclpy.init()
     node = Node(f"respawn_{role}")
     q = qos("training")

@@ -266,9 +266,11 @@ def pingpong(args, env: dict, tmp: Path) -> dict:
 
 _ECHO = r"""
 import sys, rclpy
+from ppod_ros.ros.environment import apply_ros_defaults
 from rclpy.executors import SingleThreadedExecutor
 from std_msgs.msg import Float64MultiArray
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+apply_ros_defaults()
 rclpy.init()
 n = rclpy.create_node('echo')
 q = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)

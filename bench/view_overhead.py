@@ -46,7 +46,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from ppod_ros.ros.environment import ros_environment  # noqa: E402
+from ppod_ros.ros.environment import apply_ros_defaults, ros_environment  # noqa: E402
 
 
 class Proc:
@@ -96,6 +96,7 @@ class Frames:
 
         from ppod_ros.ros.topics import qos
 
+        apply_ros_defaults(domain_id)  # this process joins DDS too: LOCALHOST unless the user set otherwise
         self.rclpy, self.context = rclpy, Context()
         rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node("_view_overhead", context=self.context)

@@ -250,6 +250,23 @@ def test_ros_environment_defaults():
     assert "ROS_AUTOMATIC_DISCOVERY_RANGE" not in {"PATH": "/bin"}  # the base is not modified
 
 
+def test_every_process_that_joins_dds_applies_the_localhost_default_first():
+    """Rule: every process the project starts stays on this host unless the user says otherwise.
+    A file that calls ``rclpy.init`` (a node, a tool, a benchmark or one of its children) calls
+    ``apply_ros_defaults`` as well (bench/view_overhead.py's own probe did not)."""
+    import re
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    files = [
+        p for d in ("ppod_ros", "bench", "sim_node", "replay_node", "learner_node") for p in (repo / d).rglob("*.py")
+    ]
+    inits = [p for p in files if re.search(r"rclpy\.init\(", p.read_text())]
+    assert len(inits) >= 5  # the node runtime, the topic tools, four benchmarks at least
+    missing = [str(p.relative_to(repo)) for p in inits if "apply_ros_defaults(" not in p.read_text()]
+    assert not missing, f"rclpy.init without apply_ros_defaults in {missing}"
+
+
 def test_cleanup_shm_removes_only_new_unused_files(tmp_path):
     from ppod_ros.ros import environment as rosenv
 
