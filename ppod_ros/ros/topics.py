@@ -167,7 +167,7 @@ TOPICS: dict[str, TopicSpec] = {
             "std_msgs/msg/Float64MultiArray",
             "training",
             ("sim_node", "replay_node"),
-            ("learner_node", "replay_node", "`ppod demos record`"),
+            ("learner_node", "replay_node", "`ppod demos record`", "`ppod view` (a capture)"),
             "step record of s_t: what led there",
             "`data` = [episode_uid, t, reward r_t, terminated, truncated, behaviour_logp, "
             "a_{t-1}...]; flags 0/1; no action values at t = 0; replays report logp 0",
@@ -209,7 +209,7 @@ TOPICS: dict[str, TopicSpec] = {
             "diagnostic_msgs/msg/DiagnosticArray",
             "diagnostics",
             ("learner_node", "replay_node", "sim_node"),
-            ("learner_node", "`ppod view`", "monitors"),
+            ("learner_node", "replay_node (the sims' slots)", "`ppod view`", "monitors"),
             "training statistics (rho, phi, sizes of D_R and D_V, D_V priorities, success rate, fps, losses, "
             "per-slot source, episode and t)",
             "one `DiagnosticStatus` per node (`name` = `ppod/<node>`), values as key/value strings",
@@ -225,7 +225,7 @@ SERVICES: dict[str, ServiceSpec] = {
             "reset",
             "std_srvs/srv/Trigger",
             ("sim_node",),
-            ("replay_node", "`ppod demos record`"),
+            ("replay_node", "`ppod demos record`", "`ppod view` (a capture)"),
             "start a live episode in the slot (reset the env, publish s_0); `message` = the episode "
             "uid, `success` false if the slot cannot start one",
         ),
