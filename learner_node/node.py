@@ -67,8 +67,11 @@ class LearnerNode(Node):
             self.step_subs.append((obs, rec))
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", qos("diagnostics"))
         self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, qos("diagnostics"))
+        self._updating = False
         if cfg.ros.diagnostics_period > 0:
             self.create_timer(cfg.ros.diagnostics_period, self._publish_diagnostics)
+            if hasattr(self.learner, "on_updating"):  # the replay node waits out an update it is told of
+                self.learner.on_updating = self._say_updating
         if cfg.ros.update_timeout > 0 or cfg.ros.unheard_timeout > 0:  # lost sources, silence (BatchSession.tick)
             self.create_timer(min(1.0, (cfg.ros.update_timeout or 4.0) / 4), self._tick)
         self._flush = self.create_timer(max(cfg.ros.batch_wait, 1e-4), lambda: self.session.flush(time.monotonic()))
@@ -138,7 +141,15 @@ class LearnerNode(Node):
         waits = getattr(self.learner, "update_waits_for", dict)()
         d["update_waits_for"] = " ".join(f"{k}:{n}" for k, n in waits.items())  # slot:rows, while others are held
         d["done"] = self.learner.done
+        d["updating"] = int(self._updating)  # 1 only in the status sent as an update starts
+        d["slots_in"] = self._slots_in
         return d
+
+    def _say_updating(self, busy: bool) -> None:
+        """Before and after each update: this thread answers no slot meanwhile, for maybe longer
+        than ``ros.slot_timeout`` (ReplaySession.learner_updating)."""
+        self._updating = busy
+        self._publish_diagnostics()
 
     def _publish_diagnostics(self, final: bool = False) -> None:
         if rclpy.ok(context=self.context):

@@ -20,7 +20,7 @@ from std_msgs.msg import Float64MultiArray
 
 from ppod_ros.algo.replay import BackgroundSaver
 from ppod_ros.core.protocol import StepMsg
-from ppod_ros.core.sessions.peers import PeerWatch, SlotCoverage, slots_scope
+from ppod_ros.core.sessions.peers import PeerWatch, SlotCoverage, learner_updating, slots_scope
 from ppod_ros.core.sessions.replay_slots import ReplaySession
 from ppod_ros.experiment import build
 from ppod_ros.ros import codecs as rc
@@ -137,7 +137,11 @@ class ReplayNode(Node):
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         now = time.monotonic()
         for st in msg.status:
-            self.coverage.announce_status(st.name, {kv.key: kv.value for kv in st.values}, self._slots_in, now)
+            values = {kv.key: kv.value for kv in st.values}
+            self.coverage.announce_status(st.name, values, self._slots_in, now)
+            updating = learner_updating(values, self._slots_in)  # our learner, in a PPO update or not
+            if updating is not None:
+                self.session.learner_updating(updating, now)
 
     def _tick(self) -> None:
         now = time.monotonic()

@@ -180,3 +180,20 @@ def test_a_killed_replay_node_loses_no_success(node_procs, ros_env, ros_domain, 
     assert len(live) >= min(counted, on_disk.dr_max - len(on_disk.demos()))
     os.killpg(launch.pid, signal.SIGINT)
     launch.proc.wait(60)
+
+
+def test_an_update_longer_than_slot_timeout_loses_no_episode(node_procs, ros_env, ros_domain, tmp_path):
+    """The learner's thread answers no slot during a PPO update, which on a full arena and a busy
+    machine can pass ros.slot_timeout (60 s); it says so on /diagnostics, and the replay node
+    waits. Here: updates of about 2-3 s against a slot_timeout of 1 s."""
+    run_dir = tmp_path / "run"
+    slow = ["ppo.epochs=200", "ppo.num_minibatches=16", "ros.slot_timeout=1.0", "ros.update_timeout=0"]
+    launch = _launch(node_procs, ros_domain, run_dir, "--frames", "3072", *(a for s in slow for a in ("--set", s)))
+    assert launch.proc.wait(300) == 0, launch.output()[-4000:]
+    out = launch.output()
+    assert "learner_node finished (frame budget reached)" in out
+    assert "source lost mid-episode" not in out and "abandoned" not in out, out[-4000:]
+    import json
+
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["frames"] >= 3072 and summary.get("replay/lost_episodes", 0) == 0

@@ -5,7 +5,14 @@ from __future__ import annotations
 
 import pytest
 
-from ppod_ros.core.sessions.peers import PeerWatch, SlotCoverage, format_slots, parse_slots, slots_scope
+from ppod_ros.core.sessions.peers import (
+    PeerWatch,
+    SlotCoverage,
+    format_slots,
+    learner_updating,
+    parse_slots,
+    slots_scope,
+)
 
 
 def test_the_first_source_is_the_baseline_and_a_new_gid_is_a_restart():
@@ -112,3 +119,12 @@ def test_only_announcements_of_this_stack_count():
 def test_the_slots_scope_is_the_namespace_and_the_slot_prefix():
     assert slots_scope("/", "env") == "/env"  # the root namespace
     assert slots_scope("/robot", "env") == slots_scope("/robot/", "env") == "/robot/env"
+
+
+def test_the_learners_updating_flag_is_read_only_from_this_stacks_learner():
+    ours = slots_scope("/", "env")
+    assert learner_updating({"updating": "1", "slots_in": ours, "fps": "3"}, ours) is True
+    assert learner_updating({"updating": "0", "slots_in": ours}, ours) is False
+    assert learner_updating({"updating": "1", "slots_in": slots_scope("/b", "env")}, ours) is None  # another stack
+    assert learner_updating({"slots_in": ours, "rho": "0.1"}, ours) is None  # not a learner's status
+    assert learner_updating({"updating": "1"}, ours) is None  # no scope: not known to be ours

@@ -511,6 +511,50 @@ def test_a_learner_that_never_answers_still_ends_the_episode_after_slot_timeout(
     assert coord.lost_episodes == 1 and any("no progress" in w for w in warnings(port))
 
 
+def test_an_update_longer_than_slot_timeout_abandons_no_slot_the_learner_owes():
+    """A full arena's update on a busy machine can pass slot_timeout; the learner says it is in one
+    (its /diagnostics 'updating'), and the slots it owes wait, live and replayed alike."""
+    from ppod_ros.core.sessions.replay_slots import UPDATE_LIMIT
+
+    live, c_live, _, p_live = make()
+    start_live(live, p_live)
+    live.on_step(0, step(0), 1.5)  # the learner holds it through the update
+    replay, c_replay, _, p_replay = make(rho=1.0, demos=[demo()])
+    replay.learner_present()
+    replay.tick(1.0)  # serves the demonstration's first step
+    assert replay.state(0) == "replay"
+    for sess in (live, replay):
+        sess.learner_updating(True, 2.0)
+        sess.tick(2.0 + 3 * SLOT)
+        sess.learner_updating(True, 2.0 + 3 * SLOT)  # said again: the same update
+        sess.learner_updating(False, 2.0 + 3 * SLOT + 1)  # over: the clocks start again from here
+        sess.tick(2.0 + 4 * SLOT)
+    assert c_live.lost_episodes == 0 and live.state(0) == "live"
+    assert replay.state(0) == "replay" and not any("abandoned" in w for w in warnings(p_replay))
+    live.tick(2.0 + 4 * SLOT + 1.1)  # still no answer slot_timeout after the update: given up, as before
+    replay.tick(2.0 + 4 * SLOT + 1.1)
+    assert c_live.lost_episodes == 1 and any("abandoned" in w for w in warnings(p_replay))
+    # an update that is never said to end holds the slots for at most UPDATE_LIMIT slot time-outs
+    again, c2, _, p2 = make()
+    start_live(again, p2)
+    again.on_step(0, step(0), 2.0)
+    again.learner_updating(True, 2.5)
+    again.tick(2.5 + UPDATE_LIMIT * SLOT - 1.0)
+    assert c2.lost_episodes == 0
+    again.tick(2.5 + UPDATE_LIMIT * SLOT + 0.1)
+    assert c2.lost_episodes == 1 and any("no progress" in w for w in warnings(p2))
+
+
+def test_an_update_spares_only_the_slots_whose_answer_the_learner_owes():
+    sess, coord, _, port = make()
+    start_live(sess, port)
+    sess.on_step(0, step(0), 2.0)
+    sess.on_action(0, act(0), 2.1)  # answered: the source owes step 1, and says nothing
+    sess.learner_updating(True, 2.2)
+    sess.tick(2.1 + LOST + 0.1)
+    assert coord.lost_episodes == 1 and any("nothing heard" in w for w in warnings(port))
+
+
 def test_lost_source_warnings_are_throttled():
 
     n = 5

@@ -92,7 +92,9 @@ class Learner:
 
     Built by :meth:`ppod_ros.experiment.Experiment.learner` from the ``model`` and ``ppo`` groups.
     ``reward_transform`` (GAIL) relabels a full rollout before returns are computed;
-    ``on_update(learner)`` runs after every update (logging, checkpoints).
+    ``on_update(learner)`` runs after every update (logging, checkpoints). ``on_updating(busy)``
+    is told ``True`` before an update and ``False`` after it and its ``on_update`` (the learner
+    node says so on ``/diagnostics``: the replay node does not take the silence for a lost slot).
     """
 
     def __init__(
@@ -146,6 +148,7 @@ class Learner:
         self.reward_transform = reward_transform
         self.update_threads = update_threads  # torch threads for the update (None: as for acting)
         self.on_update: Callable[[Learner], None] | None = None
+        self.on_updating: Callable[[bool], None] | None = None
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -324,6 +327,15 @@ class Learner:
         return self._update_and_release(sorted(self.held))
 
     def _update_and_release(self, slots: list[int] | None = None) -> dict[int, ActionMsg]:
+        if self.on_updating is None:
+            return self._run_update(slots)
+        self.on_updating(True)
+        try:
+            return self._run_update(slots)
+        finally:
+            self.on_updating(False)
+
+    def _run_update(self, slots: list[int] | None) -> dict[int, ActionMsg]:
         acting = torch.get_num_threads()
         if self.update_threads and self.update_threads != acting:
             torch.set_num_threads(self.update_threads)

@@ -186,7 +186,7 @@ class RosConfig:
     lost_timeout: float = 15.0
     """replay_node: a live slot with nothing heard for this many seconds has lost its source"""
     slot_timeout: float = 60.0
-    """replay_node: a slot with no progress for this many seconds has lost its source"""
+    """replay_node: a slot with no progress for this many seconds has lost its source (not counted in a PPO update)"""
     diagnostics_period: float = 1.0
     """all nodes: seconds between /diagnostics messages; 0: none"""
     save_every_s: float = 120.0

@@ -49,6 +49,14 @@ def slots_scope(namespace: str, slot_prefix: str) -> str:
     return f"{namespace.rstrip('/')}/{slot_prefix}"
 
 
+def learner_updating(values: dict[str, str], scope: str) -> bool | None:
+    """From one ``/diagnostics`` status: whether the learner of ``scope`` (``slots_in``) is in a
+    PPO update (its ``updating`` value), or None when the status is not that learner's."""
+    if values.get("slots_in") != scope or "updating" not in values:
+        return None
+    return values["updating"].strip().lower() in ("1", "true")
+
+
 def format_slots(slots: Iterable[int]) -> str:
     """``[0, 1, 2, 5, 7, 8]`` -> ``'0-2,5,7-8'`` (empty: ``''``)."""
     out: list[str] = []

@@ -99,6 +99,7 @@ if TYPE_CHECKING:
     from ppod_ros.core.episode import Episode
 
 RESET_TIMEOUT = 5.0  # s without an answer from the reset service before the request is retried (at most)
+UPDATE_LIMIT = 10  # slot time-outs a learner's update may last before its slots are abandoned anyway
 FIRST_RESET_TIMEOUT = 0.5  # the same for a slot's first try; doubled on each unanswered try up to RESET_TIMEOUT
 WARN_INTERVAL = 10.0  # seconds between two warnings of one kind (the rest are counted)
 MIN_SAVE_INTERVAL = 10.0  # s between two saves triggered by episode counts (a save writes bags)
@@ -294,6 +295,7 @@ class ReplaySession:
         self._slots = [_Slot(k) for k in range(self.num_slots)]
         self._t0 = float(now)
         self._learner_seen = False
+        self._updating_since: float | None = None  # the learner said it is in an update (learner_updating)
         self._waiting_logged = False
         self._save_requested = False
 
@@ -339,6 +341,30 @@ class ReplaySession:
         by the slot timeouts, not by stopping the schedule."""
         if present:
             self._learner_seen = True
+
+    def learner_updating(self, updating: bool, now: float) -> None:
+        """The learner says it is in a PPO update (``True``, at its start) or not (``False``: its
+        statuses between updates). Its single thread answers no slot meanwhile, which may take
+        longer than ``slot_timeout`` (a full arena's update on a busy machine), so a slot whose answer
+        the learner owes is not abandoned during it, for at most ``UPDATE_LIMIT`` slot time-outs; at
+        its end each such slot's clock starts again."""
+        if updating:
+            if self._updating_since is None:
+                self._updating_since = now
+            return
+        if self._updating_since is None:
+            return
+        self._updating_since = None
+        for s in self._slots:
+            if self._learner_owes(s):
+                s.last_progress = max(s.last_progress, now)
+
+    def _learner_owes(self, s: _Slot) -> bool:
+        """The slot's step was served or observed and the learner has not answered it."""
+        return s.state in ("live", "replay") and s.last_step is not None and s.last_action != s.last_step
+
+    def _learner_in_update(self, now: float) -> bool:
+        return self._updating_since is not None and now - self._updating_since <= UPDATE_LIMIT * self.slot_timeout
 
     def on_step(self, slot: int, step: StepMsg, now: float) -> None:
         """A complete (paired, decoded) step from the slot's topics, not one of our own (:meth:`is_own`)."""
@@ -454,7 +480,10 @@ class ReplaySession:
                 # all for slot_timeout still ends the episode (a restarted learner never answers).
                 learner_owes = s.last_step is not None and s.last_action != s.last_step
                 silent, stuck = now - s.last_heard, now - s.last_progress
-                if (silent > self.heartbeat_timeout and not learner_owes) or stuck > self.slot_timeout:
+                stuck_counts = not (learner_owes and self._learner_in_update(now))  # see learner_updating
+                if (silent > self.heartbeat_timeout and not learner_owes) or (
+                    stuck > self.slot_timeout and stuck_counts
+                ):
                     why = (
                         f"no progress for {stuck:.1f} s"
                         if stuck > self.slot_timeout
@@ -468,7 +497,9 @@ class ReplaySession:
                     )
                     self._lost(s, now)
             elif s.state == "replay":
-                if now - s.last_progress > self.slot_timeout:
+                if now - s.last_progress > self.slot_timeout and not (
+                    self._learner_owes(s) and self._learner_in_update(now)
+                ):
                     self.out.log(
                         "warning",
                         f"slot {s.index}: replayed episode {s.uid} got no answer for "
