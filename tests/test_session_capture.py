@@ -216,6 +216,33 @@ def test_stalled_episode_times_out_with_code_1(tmp_path):
     assert writer.kept == []
 
 
+def test_a_lost_reset_answer_is_asked_for_again_with_a_doubling_wait(tmp_path):
+    """A new client's first answers are lost until the simulator has matched its response reader:
+    the request goes out again (the transport then drops the earlier one's answer)."""
+    from ppod_ros.core.sessions.capture import RESET_RETRY_FIRST, RESET_RETRY_MAX, STASH_LIMIT
+
+    session, port, writer = make(tmp_path)
+    session.start(0.0, timeout=30.0)
+    session.tick(0.0)
+    assert port.resets == 1
+    session.tick(RESET_RETRY_FIRST - 0.01)
+    assert port.resets == 1
+    t, sent = 0.0, [0.0]
+    while t < 20.0:
+        t = round(t + 0.01, 2)
+        session.tick(t)
+        if port.resets > len(sent):
+            sent.append(t)
+    waits = [round(b - a, 1) for a, b in zip(sent, sent[1:])]
+    assert waits[:4] == [RESET_RETRY_FIRST * 2**i for i in range(4)] and max(waits) == RESET_RETRY_MAX
+    for step in (e for k in range(300) for e in episode(100 + k, length=1)):
+        session.on_step(step, t)
+    assert len(session.stash) == STASH_LIMIT  # the newest, not every step since
+    feed(session, episode(9, length=2), t)
+    session.on_reset_answer(True, "9", t)  # the latest request's answer: its episode is recorded
+    assert session.state == PAUSE and len(writer.kept) == 1 and session.tick(t + 0.1) == 0
+
+
 def test_failed_reset_answer_is_an_error(tmp_path):
     session, port, writer = make(tmp_path)
     session.start(0.0)

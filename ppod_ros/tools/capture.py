@@ -210,6 +210,7 @@ class CaptureNode:
         )
         self.cmd_pub = self.node.create_publisher(Twist, slot_topic(prefix, slot, "cmd_vel"), 10)
         self.reset_cli = self.node.create_client(Trigger, slot_topic(prefix, slot, "reset"))
+        self._reset_future = None  # the latest reset request (an earlier one's answer goes nowhere)
         self.reset_name = self.reset_cli.srv_name
         self.pairer = StepPairer()
         self.capture = CaptureSession(
@@ -249,6 +250,8 @@ class CaptureNode:
             self.capture.on_step(step, time.monotonic())
 
     def _on_reset_done(self, fut) -> None:
+        if fut is not self._reset_future:
+            return  # an earlier request's answer, after it was sent again
         now = time.monotonic()
         try:
             resp = fut.result()
@@ -266,7 +269,11 @@ class CaptureNode:
     def request_reset(self) -> bool:
         if not self.reset_cli.service_is_ready():
             return False
-        self.reset_cli.call_async(self.Trigger.Request()).add_done_callback(self._on_reset_done)
+        fut = self.reset_cli.call_async(self.Trigger.Request())
+        if self._reset_future is not None and not self._reset_future.done():
+            self.reset_cli.remove_pending_request(self._reset_future)  # sent again: only the latest answers
+        self._reset_future = fut
+        fut.add_done_callback(self._on_reset_done)
         return True
 
     def log(self, text: str) -> None:

@@ -169,7 +169,8 @@ class CapturePort(Protocol):
     def request_reset(self) -> bool:
         """Call the slot's ``reset`` service without waiting; False (nothing sent) while it is not
         ready. The answer comes back through :meth:`CaptureSession.on_reset_answer` (or
-        :meth:`CaptureSession.on_reset_error`)."""
+        :meth:`CaptureSession.on_reset_error`); only the latest request's: a request sent again
+        (its answer was lost) makes the earlier one's answer, should it still come, go nowhere."""
 
     def log(self, text: str) -> None:
         """One line for the user."""
@@ -186,6 +187,11 @@ class ShadowOperator(Protocol):
 
 
 WAITING_SIM, RESETTING, RECORDING, PAUSE = "waiting_sim", "resetting", "recording", "pause"
+# A reset's answer is lost whenever the simulator has not yet matched a new client's response
+# reader (the rule right after the client appears): unanswered, the request is sent again after
+# this wait, doubled each time up to RESET_RETRY_MAX (as the replay node does)
+RESET_RETRY_FIRST, RESET_RETRY_MAX = 0.5, 5.0
+STASH_LIMIT = 256  # steps kept while a reset's answer is on its way (the newest)
 
 
 class CaptureSession:
@@ -231,6 +237,8 @@ class CaptureSession:
         self.last_heard = 0.0  # the last step that made progress (or the reset's answer)
         self.reset_at = 0.0  # when the current reset became due
         self.reset_sent = False  # the current reset's request went out (False: service not ready yet)
+        self.sent_at = 0.0  # when the current request went out
+        self.reset_tries = 0  # requests of the current reset sent again for want of an answer
         self.next_reset_at = 0.0
         self.stash: list[StepMsg] = []
         self.timeout = 0.0
@@ -267,6 +275,7 @@ class CaptureSession:
             return  # the first error stays the reported one; nothing is recorded after the end
         if self.state == RESETTING:
             self.stash.append(step)  # the episode's first steps can arrive before the reset's answer
+            del self.stash[:-STASH_LIMIT]
             return
         if self.state != RECORDING or step.episode != self.uid:
             return  # another episode (an earlier one re-sent, or not started by this recorder)
@@ -354,6 +363,12 @@ class CaptureSession:
                 self._reset(now, fallback=RESETTING)
             elif self.state == RESETTING and not self.reset_sent:
                 self.reset_sent = self.port.request_reset()  # the service went away between episodes
+                self.sent_at = now
+            elif self.state == RESETTING:
+                wait = min(RESET_RETRY_MAX, RESET_RETRY_FIRST * 2 ** min(self.reset_tries, 16))
+                if now - self.sent_at > wait and self.port.request_reset():  # its answer was lost
+                    self.reset_tries += 1
+                    self.sent_at = now
         if not self.finished and self.timeout > 0:
             if self.state == WAITING_SIM and now - self.started_at > self.timeout:
                 self.port.log(
@@ -380,6 +395,7 @@ class CaptureSession:
         (``waiting_sim`` at the start; ``resetting`` unsent between episodes, retried every tick
         and bounded by the reset timeout)."""
         self.state, self.stash, self.reset_at, self.reset_sent = RESETTING, [], now, True
+        self.sent_at, self.reset_tries = now, 0
         if not self.port.request_reset():
             self.reset_sent = False
             self.state = fallback
