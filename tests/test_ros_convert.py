@@ -389,3 +389,47 @@ def test_an_answer_without_action_values_is_enough_for_a_final_step():
     with pytest.raises(rc.MessageError) as e:
         rc.decode_action(msg, spec)
     assert e.value.kind == "range"
+
+
+def test_reset_clients_tell_a_failed_call_from_an_answer_that_failed_to_be_handled():
+    """A failed call is answered as a refusal; an error while handling a real answer is not
+    turned into a second, made-up refusal of the same request."""
+    import warnings
+
+    from rclpy.task import Future
+
+    from ppod_ros.ros.runtime import ResetClients
+
+    class Client:
+        def __init__(self):
+            self.futures = []
+
+        def service_is_ready(self):
+            return True
+
+        def call_async(self, request):
+            self.futures.append(Future())
+            return self.futures[-1]
+
+    class Node:
+        def create_client(self, srv, name):
+            return Client()
+
+    calls = []
+
+    def on_answer(slot, ok, message):
+        calls.append((slot, ok, message))
+        if ok:
+            raise RuntimeError("a bug in the session")
+
+    clients = ResetClients(Node(), "env", [0], on_answer)
+    assert clients.request(0)
+    fut = clients.clients[0].futures[-1]
+    answer = type("Answer", (), {"success": True, "message": "7"})()
+    with warnings.catch_warnings(record=True):  # rclpy reports a done callback's exception as a warning
+        warnings.simplefilter("always")
+        fut.set_result(answer)
+    assert calls == [(0, True, "7")]
+    assert clients.request(0)
+    clients.clients[0].futures[-1].set_exception(OSError("the service went away"))
+    assert calls[-1][:2] == (0, False) and "the service went away" in calls[-1][2]

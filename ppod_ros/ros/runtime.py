@@ -154,6 +154,8 @@ class ResetClients:
         del self.futures[slot]
         try:
             r = fut.result()
-            self.on_answer(slot, bool(r.success), str(r.message))
         except Exception as exc:  # noqa: BLE001 - a failed call is retried like a refused one
             self.on_answer(slot, False, f"reset failed: {exc!r}")
+            return
+        # outside the try: an error in handling the answer is the session's, not a failed call
+        self.on_answer(slot, bool(r.success), str(r.message))
