@@ -122,6 +122,18 @@ def test_a_live_action_is_never_published_with_the_replay_mark():
     assert learner.storage.logps[0, 0] < 0.0  # stored as the live step it is
 
 
+def test_a_continuous_actions_positive_log_density_is_published_as_it_is():
+    from gymnasium.spaces import Box
+
+    cfg = corridor_cfg(num_envs=1)
+    obs_space = Box(-1.0, 1.0, (3,), np.float32)
+    learner = Learner(obs_space, Box(-1.0, 1.0, (2,)), 1, model=cfg.model, ppo=cfg.ppo, total_frames=1000)
+    with torch.no_grad():
+        learner.model.log_std.fill_(-3.0)  # sigma 0.05: densities far above 1
+    a = learner.act({0: StepMsg(episode=5, t=0, obs=np.zeros(3, np.float32))})[0]
+    assert a.logp > 1.0  # not clamped: its ratio would be wrong
+
+
 def test_step_that_does_not_follow_is_dropped():
     cfg = corridor_cfg(num_envs=1)
     env = gym.make("ppod_ros/Corridor-v0")

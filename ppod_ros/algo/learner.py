@@ -38,8 +38,8 @@ from ppod_ros.core.protocol import ActionMsg, StepMsg
 
 # A behaviour log-prob of exactly 0 marks a replayed step (PPO+BC's mask, the live / replayed split
 # of the update's statistics). A confident categorical can give a live action a float32 log-prob of
-# 0 (a logit gap of about 17 or more): the learner publishes at most this for its own actions,
-# which changes no ratio.
+# exactly 0 (a logit gap of about 17 or more): the learner publishes this instead, which changes no
+# ratio. Only an exact 0 is replaced (a Gaussian's log-density is often above 0).
 LIVE_LOGP_MAX = -1e-30
 
 
@@ -285,7 +285,7 @@ class Learner:
             episode=msg.episode,
             t=msg.t,
             action=action.numpy().astype(np.float64).reshape(-1),
-            logp=min(float(logp), LIVE_LOGP_MAX),
+            logp=LIVE_LOGP_MAX if float(logp) == 0.0 else float(logp),
             value=float(value),
         )
 
