@@ -23,10 +23,11 @@ from ppod_ros.core.protocol import ActionMsg
 from ppod_ros.core.sessions.learner_batch import BatchSession, silence_diagnosis
 from ppod_ros.core.sessions.learner_run import LearnerRun
 from ppod_ros.core.sessions.peers import slots_scope
+from ppod_ros.core.sessions.replay_slots import UPDATING_HEARTBEAT
 from ppod_ros.experiment import build
 from ppod_ros.ros import codecs as rc
 from ppod_ros.ros.params import declare_config
-from ppod_ros.ros.runtime import LogOnce, diagnostic_array, shutdown_logger, spin_node
+from ppod_ros.ros.runtime import Heartbeat, LogOnce, diagnostic_array, shutdown_logger, spin_node
 from ppod_ros.ros.topics import qos, training_publisher, training_subscription
 
 
@@ -68,6 +69,7 @@ class LearnerNode(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, "/diagnostics", qos("diagnostics"))
         self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, qos("diagnostics"))
         self._updating = False
+        self._beat = Heartbeat(UPDATING_HEARTBEAT, self._publish_updating)  # through each update
         if cfg.ros.diagnostics_period > 0:
             self.create_timer(cfg.ros.diagnostics_period, self._publish_diagnostics)
             if hasattr(self.learner, "on_updating"):  # the replay node waits out an update it is told of
@@ -146,10 +148,21 @@ class LearnerNode(Node):
         return d
 
     def _say_updating(self, busy: bool) -> None:
-        """Before and after each update: this thread answers no slot meanwhile, for maybe longer
-        than ``ros.slot_timeout`` (ReplaySession.learner_updating)."""
+        """Before and after each update, and every second through it from the heartbeat's thread:
+        this thread answers no slot meanwhile, for maybe longer than ``ros.slot_timeout``
+        (ReplaySession.learner_updating)."""
         self._updating = busy
+        if not busy:
+            self._beat.stop()
         self._publish_diagnostics()
+        if busy:
+            self._beat.start()
+
+    def _publish_updating(self) -> None:
+        """The heartbeat's status, from its thread: only what the update does not change."""
+        if rclpy.ok(context=self.context):
+            values = {"updating": 1, "slots_in": self._slots_in}
+            self.diag_pub.publish(diagnostic_array(self, f"ppod/{self.get_name()}", "updating", values))
 
     def _publish_diagnostics(self, final: bool = False) -> None:
         if rclpy.ok(context=self.context):
@@ -158,6 +171,7 @@ class LearnerNode(Node):
             self.diag_pub.publish(diagnostic_array(self, f"ppod/{self.get_name()}", text, s))
 
     def close(self) -> None:
+        self._beat.stop()  # stopped in an update: its heartbeat must not outlive it
         try:
             if self.run.finish(self.session.steps_in, self.session.elapsed(time.monotonic())) is not None:
                 self._publish_diagnostics(final=True)

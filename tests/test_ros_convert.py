@@ -433,3 +433,18 @@ def test_reset_clients_tell_a_failed_call_from_an_answer_that_failed_to_be_handl
     assert clients.request(0)
     clients.clients[0].futures[-1].set_exception(OSError("the service went away"))
     assert calls[-1][:2] == (0, False) and "the service went away" in calls[-1][2]
+
+
+def test_a_heartbeat_says_its_word_from_its_thread_until_stopped():
+    import time
+
+    from ppod_ros.ros.runtime import Heartbeat
+
+    said: list[float] = []
+    beat = Heartbeat(0.05, lambda: said.append(time.monotonic()))
+    beat.start()
+    time.sleep(0.4)
+    beat.stop()
+    n = len(said)
+    time.sleep(0.15)
+    assert 3 <= n <= 9 and len(said) == n  # about every 50 ms, and nothing after stop()

@@ -187,7 +187,7 @@ def test_an_update_longer_than_slot_timeout_loses_no_episode(node_procs, ros_env
     machine can pass ros.slot_timeout (60 s); it says so on /diagnostics, and the replay node
     waits. Here: updates of about 2-3 s against a slot_timeout of 1 s."""
     run_dir = tmp_path / "run"
-    slow = ["ppo.epochs=200", "ppo.num_minibatches=16", "ros.slot_timeout=1.0", "ros.update_timeout=0"]
+    slow = ["ppo.epochs=200", "ppo.num_minibatches=16", "ros.slot_timeout=1.0"]
     launch = _launch(node_procs, ros_domain, run_dir, "--frames", "3072", *(a for s in slow for a in ("--set", s)))
     assert launch.proc.wait(300) == 0, launch.output()[-4000:]
     out = launch.output()

@@ -511,37 +511,67 @@ def test_a_learner_that_never_answers_still_ends_the_episode_after_slot_timeout(
     assert coord.lost_episodes == 1 and any("no progress" in w for w in warnings(port))
 
 
+def _update(sess, start, end, step=1.0):
+    """The learner in a PPO update from ``start`` to ``end``, saying so every ``step`` s, ticked."""
+    t = start
+    while t < end:
+        sess.learner_updating(True, t)
+        sess.tick(t)
+        t += step
+    sess.learner_updating(False, end)
+
+
 def test_an_update_longer_than_slot_timeout_abandons_no_slot_the_learner_owes():
     """A full arena's update on a busy machine can pass slot_timeout; the learner says it is in one
-    (its /diagnostics 'updating'), and the slots it owes wait, live and replayed alike."""
-    from ppod_ros.core.sessions.replay_slots import UPDATE_LIMIT
-
+    (its /diagnostics 'updating', every second), and the slots it owes wait, live and replayed
+    alike: the update's time is left out of their no-progress clock."""
     live, c_live, _, p_live = make()
     start_live(live, p_live)
     live.on_step(0, step(0), 1.5)  # the learner holds it through the update
     replay, c_replay, _, p_replay = make(rho=1.0, demos=[demo()])
     replay.learner_present()
-    replay.tick(1.0)  # serves the demonstration's first step
+    replay.tick(1.5)  # serves the demonstration's first step
     assert replay.state(0) == "replay"
     for sess in (live, replay):
-        sess.learner_updating(True, 2.0)
-        sess.tick(2.0 + 3 * SLOT)
-        sess.learner_updating(True, 2.0 + 3 * SLOT)  # said again: the same update
-        sess.learner_updating(False, 2.0 + 3 * SLOT + 1)  # over: the clocks start again from here
-        sess.tick(2.0 + 4 * SLOT)
+        _update(sess, 2.0, 2.0 + 3 * SLOT)
+        sess.tick(1.5 + 3 * SLOT + SLOT - 0.5)  # 0.5 s before 60 s of the slot's own time
     assert c_live.lost_episodes == 0 and live.state(0) == "live"
     assert replay.state(0) == "replay" and not any("abandoned" in w for w in warnings(p_replay))
-    live.tick(2.0 + 4 * SLOT + 1.1)  # still no answer slot_timeout after the update: given up, as before
-    replay.tick(2.0 + 4 * SLOT + 1.1)
+    for sess in (live, replay):
+        sess.tick(1.5 + 3 * SLOT + SLOT + 0.6)  # still no answer, 60 s of its own time: given up, as before
     assert c_live.lost_episodes == 1 and any("abandoned" in w for w in warnings(p_replay))
-    # an update that is never said to end holds the slots for at most UPDATE_LIMIT slot time-outs
+
+
+def test_a_slot_never_answered_is_abandoned_through_many_short_updates():
+    sess, coord, _, port = make()
+    start_live(sess, port)
+    sess.on_step(0, step(0), 1.0)  # never answered (the learner dropped it)
+    t = 1.0
+    while coord.lost_episodes == 0 and t < 10 * SLOT:
+        _update(sess, t + 2.0, t + 5.0)  # an update of 3 s every 5 s: the slot's own time still runs
+        sess.tick(t + 5.0)
+        t += 5.0
+    assert coord.lost_episodes == 1 and SLOT * 1.5 < t < SLOT * 3.5  # 60 s of its own time: about 150 s
+
+
+def test_a_learner_that_dies_in_its_update_is_not_waited_for_long():
+    from ppod_ros.core.sessions.replay_slots import UPDATE_LIMIT, UPDATING_STALE
+
+    sess, coord, _, port = make()
+    start_live(sess, port)
+    sess.on_step(0, step(0), 2.0)
+    sess.learner_updating(True, 2.0)
+    sess.learner_updating(True, 12.0)  # ... and then nothing more: it died at about 12 s
+    sess.tick(12.0 + UPDATING_STALE + 0.1)
+    sess.tick(2.0 + 10.0 + SLOT - 0.5)
+    assert coord.lost_episodes == 0  # its last 10 s in the update do not count
+    sess.tick(2.0 + 10.0 + SLOT + 0.5)
+    assert coord.lost_episodes == 1
+    # an update said to go on for ever stops pausing the clocks after UPDATE_LIMIT slot time-outs
     again, c2, _, p2 = make()
     start_live(again, p2)
     again.on_step(0, step(0), 2.0)
-    again.learner_updating(True, 2.5)
-    again.tick(2.5 + UPDATE_LIMIT * SLOT - 1.0)
-    assert c2.lost_episodes == 0
-    again.tick(2.5 + UPDATE_LIMIT * SLOT + 0.1)
+    _update(again, 2.5, 2.5 + UPDATE_LIMIT * SLOT + 2 * SLOT, step=2.0)
     assert c2.lost_episodes == 1 and any("no progress" in w for w in warnings(p2))
 
 

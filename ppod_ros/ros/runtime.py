@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import sys
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -64,6 +65,35 @@ def diagnostic_array(node: Node, name: str, message: str, values: dict[str, Any]
     arr.header.stamp = node.get_clock().now().to_msg()
     arr.status = [st]
     return arr
+
+
+class Heartbeat:
+    """``say()`` every ``period`` s from a thread of its own, from :meth:`start` to :meth:`stop`:
+    for a node whose executor thread is busy (the learner's update). ``say`` must read nothing that
+    thread changes meanwhile (rclpy's publish is thread-safe)."""
+
+    def __init__(self, period: float, say: Callable[[], None]):
+        self.period, self.say = float(period), say
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="ppod-heartbeat", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period):
+            try:
+                self.say()
+            except Exception:  # noqa: BLE001 - shutting down under it: the next beat or stop() ends it
+                pass
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0 * self.period + 1.0)
+            self._thread = None
 
 
 def spin_node(factory: Callable[[list[str]], Node], args: list[str] | None, name: str) -> int:

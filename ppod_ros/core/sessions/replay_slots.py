@@ -100,6 +100,9 @@ if TYPE_CHECKING:
 
 RESET_TIMEOUT = 5.0  # s without an answer from the reset service before the request is retried (at most)
 UPDATE_LIMIT = 10  # slot time-outs a learner's update may last before its slots are abandoned anyway
+# the learner says 'updating' every UPDATING_HEARTBEAT s through an update; unsaid for
+# UPDATING_STALE s, the update is over (the learner died in it)
+UPDATING_HEARTBEAT, UPDATING_STALE = 1.0, 5.0
 FIRST_RESET_TIMEOUT = 0.5  # the same for a slot's first try; doubled on each unanswered try up to RESET_TIMEOUT
 WARN_INTERVAL = 10.0  # seconds between two warnings of one kind (the rest are counted)
 MIN_SAVE_INTERVAL = 10.0  # s between two saves triggered by episode counts (a save writes bags)
@@ -296,6 +299,7 @@ class ReplaySession:
         self._t0 = float(now)
         self._learner_seen = False
         self._updating_since: float | None = None  # the learner said it is in an update (learner_updating)
+        self._updating_heard = 0.0  # when it last said so
         self._waiting_logged = False
         self._save_requested = False
 
@@ -343,21 +347,30 @@ class ReplaySession:
             self._learner_seen = True
 
     def learner_updating(self, updating: bool, now: float) -> None:
-        """The learner says it is in a PPO update (``True``, at its start) or not (``False``: its
-        statuses between updates). Its single thread answers no slot meanwhile, which may take
-        longer than ``slot_timeout`` (a full arena's update on a busy machine), so a slot whose answer
-        the learner owes is not abandoned during it, for at most ``UPDATE_LIMIT`` slot time-outs; at
-        its end each such slot's clock starts again."""
+        """The learner says it is in a PPO update (``True``: at its start and every
+        ``UPDATING_HEARTBEAT`` s through it) or not (``False``: its statuses between updates). Its
+        single thread answers no slot meanwhile, which may take longer than ``slot_timeout`` (a full
+        arena's update on a busy machine). The update's time does not count against a slot whose
+        answer the learner owes: its no-progress clock is paused, not restarted, so a slot the
+        learner never answers still ends ``slot_timeout`` of its own time later. An update not said
+        again for ``UPDATING_STALE`` s is over at its last word (a learner that died in it); one
+        longer than ``UPDATE_LIMIT`` slot time-outs stops pausing."""
         if updating:
             if self._updating_since is None:
                 self._updating_since = now
-            return
-        if self._updating_since is None:
+            self._updating_heard = now
+        else:
+            self._end_update(now)
+
+    def _end_update(self, end: float) -> None:
+        since = self._updating_since
+        if since is None:
             return
         self._updating_since = None
+        end = min(end, since + UPDATE_LIMIT * self.slot_timeout)
         for s in self._slots:
             if self._learner_owes(s):
-                s.last_progress = max(s.last_progress, now)
+                s.last_progress += max(0.0, end - max(since, s.last_progress))
 
     def _learner_owes(self, s: _Slot) -> bool:
         """The slot's step was served or observed and the learner has not answered it."""
@@ -455,6 +468,8 @@ class ReplaySession:
                 self._waiting_logged = True
                 self.out.log("info", "waiting for the learner (no publisher on the action topics yet)")
             return
+        if self._updating_since is not None and now - self._updating_heard > UPDATING_STALE:
+            self._end_update(self._updating_heard)  # the learner stopped saying so: it died in the update
         for s in self._slots:
             if s.state == "idle":
                 self._begin(s, now)
