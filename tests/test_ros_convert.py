@@ -448,3 +448,14 @@ def test_a_heartbeat_says_its_word_from_its_thread_until_stopped():
     n = len(said)
     time.sleep(0.15)
     assert 3 <= n <= 9 and len(said) == n  # about every 50 ms, and nothing after stop()
+
+
+def test_a_node_stopped_while_it_is_built_has_not_finished(ros_env):
+    """130, not 0: a learner stopped in its BC fit or checkpoint load did not reach its budget
+    (ppod launch reads a learner's 0 as "frame budget reached")."""
+    from ppod_ros.ros.runtime import spin_node
+
+    def interrupted(argv):
+        raise KeyboardInterrupt
+
+    assert spin_node(interrupted, ["x"], "test_node") == 130

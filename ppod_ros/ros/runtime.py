@@ -22,6 +22,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from ppod_ros.core.config import ConfigError
+from ppod_ros.core.sessions.learner_run import STOPPED_EARLY
 from ppod_ros.ros.environment import apply_ros_defaults
 from ppod_ros.ros.executor import make_executor
 
@@ -97,7 +98,8 @@ class Heartbeat:
 
 
 def spin_node(factory: Callable[[list[str]], Node], args: list[str] | None, name: str) -> int:
-    """Run one node process; returns its exit code (``node.exit_code``, 2 for a configuration error).
+    """Run one node process; returns its exit code (``node.exit_code``, 2 for a configuration error,
+    130 when stopped before the node was built).
 
     ``factory(args)`` builds the node. The node may define ``finished`` (spinning stops when it is
     true) and ``close()`` (called before the executor shuts down).
@@ -113,7 +115,7 @@ def spin_node(factory: Callable[[list[str]], Node], args: list[str] | None, name
             executor = make_executor()
             node = factory(argv)
         except (KeyboardInterrupt, ExternalShutdownException):
-            return 0  # stopped while starting: nothing to report
+            return STOPPED_EARLY  # stopped while starting (a learner's BC fit takes minutes): not finished
         except (ConfigError, ValueError, TypeError, OSError) as exc:
             msg = f"{name}: cannot start: {exc}"
             try:

@@ -90,8 +90,8 @@ def _die_with_parent() -> Callable[[], None] | None:
 
     def in_child() -> None:
         prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-        if os.getppid() != parent:  # the launcher is already gone
-            os.kill(os.getpid(), signal.SIGTERM)
+        if os.getppid() != parent:  # the launcher is already gone: no node starts
+            os._exit(143)  # not a SIGTERM to itself: the launcher's own handler is still installed here
 
     return in_child
 
