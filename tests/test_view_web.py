@@ -157,3 +157,65 @@ def test_a_foreign_origin_gets_403_and_drives_nothing(served):
 
     _run(go())
     assert server.refused == 2 and model.teleop.keys_in == 0
+
+
+def test_a_capture_that_starts_slowly_leaves_the_page_heard(tmp_path):
+    """Its runner is built in a thread; meanwhile the page's heartbeats and keys are read (a page
+    unheard for 1.5 s has its robot stopped), and the start's answer comes when it is done."""
+    import threading
+
+    from ppod_ros.tools.view.model import CaptureController
+
+    go = threading.Event()
+
+    class Runner:
+        def __init__(self, writer, slot, keys):
+            from ppod_ros.core.sessions.capture import CaptureSession
+
+            class Port:
+                def publish_twist(self, *a): ...
+
+                def request_reset(self):
+                    return False
+
+                def log(self, text): ...
+
+            self.capture = CaptureSession(writer, Port(), n=1, slot=slot, keys=keys)
+
+        def spin(self): ...
+
+        def close(self): ...
+
+    def slow(writer, slot, keys):
+        assert go.wait(10)
+        return Runner(writer, slot, keys)
+
+    model = ViewModel(capture=CaptureController(tmp_path / "demos", slow, "toy", timeout=30.0))
+    model.teleop.drivable = {0}
+    server = WebServer(model, "127.0.0.1", 0, state_period=0.05, frame_period=0.02)
+    server.start()
+
+    async def go_page():
+        async with aiohttp.ClientSession() as s:
+            async with s.ws_connect(f"http://127.0.0.1:{server.port}/ws") as ws:
+                client = json.loads((await ws.receive()).data)["client"]
+                await ws.send_str(json.dumps({"type": "capture", "action": "start", "slot": 0}))
+                await asyncio.sleep(0.3)
+                before = model.teleop.heard_at[client]
+                await ws.send_str(json.dumps({"type": "alive"}))
+                deadline = time.monotonic() + 5
+                while model.teleop.heard_at[client] == before and time.monotonic() < deadline:
+                    await asyncio.sleep(0.02)
+                assert model.teleop.heard_at[client] > before and model.capture.state == "starting"
+                go.set()
+                while True:
+                    m = json.loads((await ws.receive(timeout=5)).data)
+                    if m["type"] in ("ok", "error"):
+                        break
+                assert m == {"type": "ok", "text": "capture start"} and model.capture.state == "running"
+
+    try:
+        _run(go_page())
+    finally:
+        go.set()
+        server.stop()

@@ -164,6 +164,13 @@ class WebServer:
         client = next(self._ids)
         answers: asyncio.Queue = asyncio.Queue(maxsize=MAX_ANSWERS)
         sender = asyncio.create_task(self._send_loop(ws, client, answers))
+        starting: set[asyncio.Task] = set()  # a capture's start, built in a worker thread
+
+        def answer_later(task: asyncio.Task) -> None:
+            starting.discard(task)
+            if not task.cancelled() and task.exception() is None and task.result() is not None and not answers.full():
+                answers.put_nowait(task.result())
+
         try:
             async for m in ws:
                 if m.type == WSMsgType.TEXT:
@@ -172,8 +179,15 @@ class WebServer:
                     except (ValueError, RecursionError):  # RecursionError: '[' nested 16,000 deep
                         cmd = None
                     if isinstance(cmd, dict) and cmd.get("type") == "capture" and cmd.get("action") == "start":
-                        # builds the capture's rclpy context (about a second): not on the loop that serves every page
-                        answer = await asyncio.to_thread(self.model.command, client, cmd, time.monotonic())
+                        # builds the capture's rclpy context (about a second): in a thread, not on the
+                        # loop that serves every page, and without waiting for it here, so that this
+                        # page's keys and heartbeats keep being read (a silent page stops its robot)
+                        task = asyncio.ensure_future(
+                            asyncio.to_thread(self.model.command, client, cmd, time.monotonic())
+                        )
+                        starting.add(task)
+                        task.add_done_callback(answer_later)
+                        continue
                     else:
                         answer = self.model.command(client, cmd, time.monotonic())
                 elif m.type == WSMsgType.BINARY:
