@@ -234,13 +234,16 @@ def test_a_lost_reset_answer_is_asked_for_again_with_a_doubling_wait(tmp_path):
         if port.resets > len(sent):
             sent.append(t)
     waits = [round(b - a, 1) for a, b in zip(sent, sent[1:])]
-    assert waits[:4] == [RESET_RETRY_FIRST * 2**i for i in range(4)] and max(waits) == RESET_RETRY_MAX
+    assert waits[:3] == [RESET_RETRY_FIRST * 2**i for i in range(3)] and set(waits[3:]) == {RESET_RETRY_MAX}
     for step in (e for k in range(300) for e in episode(100 + k, length=1)):
         session.on_step(step, t)
-    assert len(session.stash) == STASH_LIMIT  # the newest, not every step since
-    feed(session, episode(9, length=2), t)
+    assert [m.episode for m in session.stash] == [396, 396, 397, 397, 398, 398, 399, 399]  # the last four
+    feed(session, episode(9, length=STASH_LIMIT + 10), t)
+    nine = [m for m in session.stash if m.episode == 9]
+    assert len(nine) == STASH_LIMIT and nine[0].t == 0  # its first steps, bounded
+    session.stash = [m for m in session.stash if m.episode != 9 or m.t < 3]  # recorded below: t 0-2
     session.on_reset_answer(True, "9", t)  # the latest request's answer: its episode is recorded
-    assert session.state == PAUSE and len(writer.kept) == 1 and session.tick(t + 0.1) == 0
+    assert session.state == RECORDING and session.last_t == 2
 
 
 def test_failed_reset_answer_is_an_error(tmp_path):

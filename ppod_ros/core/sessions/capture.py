@@ -190,8 +190,11 @@ WAITING_SIM, RESETTING, RECORDING, PAUSE = "waiting_sim", "resetting", "recordin
 # A reset's answer is lost whenever the simulator has not yet matched a new client's response
 # reader (the rule right after the client appears): unanswered, the request is sent again after
 # this wait, doubled each time up to RESET_RETRY_MAX (as the replay node does)
-RESET_RETRY_FIRST, RESET_RETRY_MAX = 0.5, 5.0
-STASH_LIMIT = 256  # steps kept while a reset's answer is on its way (the newest)
+# (1 s first: a slow reset answered late is reset once more, which a user would see)
+RESET_RETRY_FIRST, RESET_RETRY_MAX = 1.0, 5.0
+# while a reset's answer is on its way: the first STASH_LIMIT steps of each of the STASH_EPISODES
+# episodes seen last (the latest request's is the newest: only its answer is delivered)
+STASH_LIMIT, STASH_EPISODES = 1024, 4
 
 
 class CaptureSession:
@@ -274,8 +277,12 @@ class CaptureSession:
         if self.finished:
             return  # the first error stays the reported one; nothing is recorded after the end
         if self.state == RESETTING:
-            self.stash.append(step)  # the episode's first steps can arrive before the reset's answer
-            del self.stash[:-STASH_LIMIT]
+            # the episode's first steps can arrive before the reset's answer
+            episodes = list(dict.fromkeys(m.episode for m in self.stash))  # in the order first seen
+            if step.episode not in episodes and len(episodes) >= STASH_EPISODES:
+                self.stash = [m for m in self.stash if m.episode != episodes[0]]
+            if sum(m.episode == step.episode for m in self.stash) < STASH_LIMIT:
+                self.stash.append(step)
             return
         if self.state != RECORDING or step.episode != self.uid:
             return  # another episode (an earlier one re-sent, or not started by this recorder)
