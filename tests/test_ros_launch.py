@@ -185,9 +185,10 @@ def test_a_killed_replay_node_loses_no_success(node_procs, ros_env, ros_domain, 
 def test_an_update_longer_than_slot_timeout_loses_no_episode(node_procs, ros_env, ros_domain, tmp_path):
     """The learner's thread answers no slot during a PPO update, which on a full arena and a busy
     machine can pass ros.slot_timeout (60 s); it says so on /diagnostics, and the replay node
-    waits. Here: updates of about 2-3 s against a slot_timeout of 1 s."""
+    waits. Here: updates of about 7-15 s against a slot_timeout of 2.5 s (which still has to cover
+    a slot held while the others fill their share, before the update starts)."""
     run_dir = tmp_path / "run"
-    slow = ["ppo.epochs=200", "ppo.num_minibatches=16", "ros.slot_timeout=1.0"]
+    slow = ["ppo.epochs=600", "ppo.num_minibatches=16", "ros.slot_timeout=2.5"]
     launch = _launch(node_procs, ros_domain, run_dir, "--frames", "3072", *(a for s in slow for a in ("--set", s)))
     assert launch.proc.wait(300) == 0, launch.output()[-4000:]
     out = launch.output()
