@@ -30,6 +30,12 @@ def test_the_learner_exiting_0_stops_the_stack_with_0(tmp_path):
     assert "sim_node stopped" in out  # stopped by the launcher, not left running
 
 
+def test_an_inference_only_learner_that_exits_0_was_stopped_not_at_a_budget(tmp_path):
+    code, out = run(tmp_path, [spec("sim_node", SLEEPER), spec("learner_node", "print('bye')")], serves_only=True)
+    assert code == 0 and "learner_node finished (stopped; it only served its policy)" in out
+    assert "frame budget" not in out
+
+
 def test_a_learner_stopped_before_its_budget_is_not_taken_for_a_finished_one(tmp_path):
     stopped = "raise SystemExit(130)"  # LearnerRun.exit_code of a run stopped by a signal not the launcher's
     code, out = run(tmp_path, [spec("sim_node", SLEEPER), spec("learner_node", stopped)])

@@ -142,8 +142,10 @@ class Launcher:
         colour: bool | None = None,
         out=None,
         python: str | None = None,
+        serves_only: bool = False,
     ):
         self.params_file = Path(params_file)
+        self.serves_only = serves_only  # ros.train false: a learner's 0 is a stop, there is no budget
         self.env = env
         self.log_dir = log_dir
         self.respawn = respawn
@@ -304,7 +306,8 @@ class Launcher:
                     c.reader.join(timeout=2.0)
                 if c.spec.name.startswith("learner") and code == 0:
                     c.finished = True
-                    self.say(f"{c.spec.name} finished (frame budget reached): stopping the stack")
+                    why = "stopped; it only served its policy" if self.serves_only else "frame budget reached"
+                    self.say(f"{c.spec.name} finished ({why}): stopping the stack")
                     return 0
                 self.say(f"{c.spec.name} {'stopped' if code == STOPPED_EARLY else 'died'} ({_describe_exit(code)})")
                 if code == 2:
@@ -534,6 +537,7 @@ def main(argv: list[str] | None = None) -> int:
         respawn_delay=cfg.ros.respawn_delay,
         grace=args.grace,
         colour=False if args.no_color else None,
+        serves_only=not cfg.ros.train,
     )
     part = "" if set(roles) == set(DEFAULT_ROLES) and slots is None else f"; nodes {','.join(roles)}"
     if slots is not None:
