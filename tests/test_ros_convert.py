@@ -459,3 +459,25 @@ def test_a_node_stopped_while_it_is_built_has_not_finished(ros_env):
         raise KeyboardInterrupt
 
     assert spin_node(interrupted, ["x"], "test_node") == 130
+
+
+def test_drops_are_logged_first_then_at_most_once_a_minute_per_kind_and_all_counted():
+    from ppod_ros.ros.runtime import LogOnce
+
+    class Logger:
+        def __init__(self):
+            self.lines = []
+
+        def warning(self, text):
+            self.lines.append(text)
+
+    t = [0.0]
+    log = Logger()
+    drops = LogOnce(log, every=60.0, clock=lambda: t[0])
+    for i in range(100):
+        t[0] = i * 1.0
+        drops("nan", f"step {i}")
+    drops("stale", "other kind")
+    assert drops.counts == {"nan": 100, "stale": 1}
+    assert [line.split(":")[1].strip().split(" (")[0] for line in log.lines] == ["step 0", "step 60", "other kind"]
+    assert "59 more since the last line" in log.lines[1]

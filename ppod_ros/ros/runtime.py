@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import sys
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -28,19 +29,29 @@ from ppod_ros.ros.executor import make_executor
 
 
 class LogOnce:
-    """Logs the first problem of each kind with what was wrong, counts the rest."""
+    """Logs the first problem of each kind with what was wrong, then at most one line a kind every
+    ``every`` s (a later, different fault of the same kind still shows), and counts them all."""
 
-    def __init__(self, logger):
-        self.logger = logger
+    def __init__(self, logger, every: float = 60.0, clock: Callable[[], float] = time.monotonic):
+        self.logger, self.every, self.clock = logger, float(every), clock
         self.counts: dict[str, int] = {}
+        self._logged: dict[str, tuple[float, int]] = {}  # kind -> (when last logged, count then)
 
     def __call__(self, kind: str, detail: str) -> None:
         n = self.counts.get(kind, 0) + 1
         self.counts[kind] = n
-        if n == 1:
+        now = self.clock()
+        last = self._logged.get(kind)
+        if last is None:
             self.logger.warning(
-                f"dropped ({kind}): {detail} (further '{kind}' drops are counted, not logged; see /diagnostics)"
+                f"dropped ({kind}): {detail} (further '{kind}' drops: at most a line every "
+                f"{self.every:g} s, all counted in /diagnostics)"
             )
+        elif now - last[0] >= self.every:
+            self.logger.warning(f"dropped ({kind}): {detail} ({n - last[1] - 1} more since the last line)")
+        else:
+            return
+        self._logged[kind] = (now, n)
 
     def total(self) -> int:
         return sum(self.counts.values())
