@@ -143,7 +143,7 @@ class LearnerNode(Node):
         waits = getattr(self.learner, "update_waits_for", dict)()
         d["update_waits_for"] = " ".join(f"{k}:{n}" for k, n in waits.items())  # slot:rows, while others are held
         d["done"] = self.learner.done
-        d["updating"] = int(self._updating)  # 1 only in the status sent as an update starts
+        d["updating"] = int(self._updating)  # 1 as an update starts (then the heartbeat's statuses say it)
         d["slots_in"] = self._slots_in
         return d
 

@@ -532,13 +532,14 @@ def test_an_update_longer_than_slot_timeout_abandons_no_slot_the_learner_owes():
     replay.learner_present()
     replay.tick(1.5)  # serves the demonstration's first step
     assert replay.state(0) == "replay"
+    start, end = 1.5 + SLOT / 2, 1.5 + SLOT / 2 + 3 * SLOT  # half its time gone before the update
     for sess in (live, replay):
-        _update(sess, 2.0, 2.0 + 3 * SLOT)
-        sess.tick(1.5 + 3 * SLOT + SLOT - 0.5)  # 0.5 s before 60 s of the slot's own time
+        _update(sess, start, end)
+        sess.tick(end + SLOT / 2 - 0.5)  # 0.5 s before 60 s of the slot's own time
     assert c_live.lost_episodes == 0 and live.state(0) == "live"
     assert replay.state(0) == "replay" and not any("abandoned" in w for w in warnings(p_replay))
     for sess in (live, replay):
-        sess.tick(1.5 + 3 * SLOT + SLOT + 0.6)  # still no answer, 60 s of its own time: given up, as before
+        sess.tick(end + SLOT / 2 + 0.6)  # 60 s of its own time: given up (a restarted clock would wait 30 s more)
     assert c_live.lost_episodes == 1 and any("abandoned" in w for w in warnings(p_replay))
 
 

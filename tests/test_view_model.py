@@ -480,6 +480,22 @@ def test_a_capture_that_starts_holds_no_lock_while_its_runner_is_built(tmp_path)
     assert runners[-1].port.twists[-1] == (1.0, 0.0)  # ...with the command pressed while it started
 
 
+def test_a_stop_or_a_closed_page_while_a_capture_starts_cancels_it(tmp_path):
+    for cancel in ({"type": "capture", "action": "stop"}, {"type": "release"}):
+        ctl, runners = _controller(tmp_path)
+        m = ViewModel(capture=ctl)
+        m.teleop.drivable = {0}
+        assert m.begin_capture(1, {"type": "capture", "action": "start", "slot": 0}, 0.0) is None
+        assert ctl.state == "starting"
+        other = m.command(2, {"type": "release"}, 0.1)  # another page closing changes nothing
+        assert other is None and ctl.state == "starting"
+        m.command(1, cancel, 0.2)  # the page that started it: Stop, or gone
+        ans = m.finish_capture(1, 0.3)
+        assert ans["type"] == "error" and "stopped while it started" in ans["text"], ans
+        assert runners[-1].closed and ctl.state == IDLE and m.capture_client is None
+        assert m.command(1, {"type": "capture", "action": "start", "slot": 0}, 1.0)["type"] == "ok"  # again: fine
+
+
 def test_a_capture_whose_runner_fails_or_outlives_the_view_goes_back_to_idle(tmp_path):
     def broken(writer, slot, keys):
         raise RuntimeError("no context")

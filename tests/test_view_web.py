@@ -201,10 +201,10 @@ def test_a_capture_that_starts_slowly_leaves_the_page_heard(tmp_path):
                 client = json.loads((await ws.receive()).data)["client"]
                 await ws.send_str(json.dumps({"type": "capture", "action": "start", "slot": 0}))
                 await asyncio.sleep(0.3)
-                before = model.teleop.heard_at[client]
+                before = model.teleop.heard_at.get(client, -1.0)
                 await ws.send_str(json.dumps({"type": "alive"}))
                 deadline = time.monotonic() + 5
-                while model.teleop.heard_at[client] == before and time.monotonic() < deadline:
+                while model.teleop.heard_at.get(client, -1.0) == before and time.monotonic() < deadline:
                     await asyncio.sleep(0.02)
                 assert model.teleop.heard_at[client] > before and model.capture.state == "starting"
                 go.set()

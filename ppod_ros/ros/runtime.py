@@ -88,18 +88,23 @@ class Heartbeat:
         self.period, self.say = float(period), say
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self.failures = 0
 
     def start(self) -> None:
-        self._stop.clear()
-        self._thread = threading.Thread(target=self._run, name="ppod-heartbeat", daemon=True)
+        if self._thread is not None and self._thread.is_alive():
+            return  # beating already
+        self._stop = threading.Event()  # its own: a thread that outlived a stop() keeps its set one
+        self._thread = threading.Thread(target=self._run, args=(self._stop,), name="ppod-heartbeat", daemon=True)
         self._thread.start()
 
-    def _run(self) -> None:
-        while not self._stop.wait(self.period):
+    def _run(self, stop: threading.Event) -> None:
+        while not stop.wait(self.period):
             try:
                 self.say()
-            except Exception:  # noqa: BLE001 - shutting down under it: the next beat or stop() ends it
-                pass
+            except Exception as exc:  # noqa: BLE001 - reported once; the beats go on
+                self.failures += 1
+                if self.failures == 1:
+                    print(f"heartbeat failed: {exc!r}", file=sys.stderr)
 
     def stop(self) -> None:
         self._stop.set()

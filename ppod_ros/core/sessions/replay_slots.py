@@ -353,14 +353,14 @@ class ReplaySession:
         arena's update on a busy machine). The update's time does not count against a slot whose
         answer the learner owes: its no-progress clock is paused, not restarted, so a slot the
         learner never answers still ends ``slot_timeout`` of its own time later. An update not said
-        again for ``UPDATING_STALE`` s is over at its last word (a learner that died in it); one
-        longer than ``UPDATE_LIMIT`` slot time-outs stops pausing."""
+        again for ``UPDATING_STALE`` s is over at its last word (a learner that died in it); past
+        ``UPDATE_LIMIT`` slot time-outs of update the slots it owes are abandoned as before."""
         if updating:
             if self._updating_since is None:
                 self._updating_since = now
             self._updating_heard = now
-        else:
-            self._end_update(now)
+        else:  # (a respawned learner's first word ends a dead one's update at most a beat after its last)
+            self._end_update(min(now, self._updating_heard + UPDATING_HEARTBEAT))
 
     def _end_update(self, end: float) -> None:
         since = self._updating_since

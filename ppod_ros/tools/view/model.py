@@ -572,6 +572,7 @@ class CaptureController:
         self._keys: deque[str] = deque(maxlen=64)
         self._log = log
         self._pending: tuple[int, DemoWriter] | None = None  # the slot and writer of a capture starting
+        self._cancelled = False  # stopped (or its page closed) while it was starting
         self._closed = False
 
     @property
@@ -620,7 +621,7 @@ class CaptureController:
             writer.prepare()
         except OSError as exc:
             return f"cannot write demonstrations to {self.out_dir}: {exc}"
-        self._pending = (int(slot), writer)
+        self._pending, self._cancelled = (int(slot), writer), False
         self.slot, self.state, self.episode, self.staged = int(slot), STARTING, None, None
         return None
 
@@ -639,9 +640,9 @@ class CaptureController:
         assert self._pending is not None
         slot, _ = self._pending
         self._pending = None
-        if self._closed and not isinstance(built, Exception):
-            built.close()  # the view stopped while the runner was built
-            built = RuntimeError("the view is stopping")
+        if (self._closed or self._cancelled) and not isinstance(built, Exception):
+            built.close()  # the view stopped, or the capture was, while the runner was built
+            built = RuntimeError("the view is stopping" if self._closed else "stopped while it started")
         if isinstance(built, Exception):
             self.state, self.slot = IDLE, None
             return f"cannot start a capture on slot {slot}: {built}"
@@ -658,6 +659,9 @@ class CaptureController:
             self.runner.capture.twist = (0.0, 0.0)
 
     def stop(self) -> str | None:
+        if self.state == STARTING:
+            self._cancelled = True  # the runner being built is closed when it is ready
+            return None
         if self.state == RUNNING and self.runner is not None:
             self.runner.capture.quit = True  # the session drops the partial episode, as on Ctrl-C
             return None
@@ -788,6 +792,7 @@ class ViewModel:
         self.capture = capture or CaptureController(None, None, "")
         self.graph = Graph()
         self.capture_client: int | None = None  # the page that started the running capture
+        self._starting_client: int | None = None  # the page whose capture is starting
         self.camera = CameraChoice(lambda: self.status.badges)
         self.info = dict(info or {})
         self.bad_commands = 0
@@ -800,7 +805,8 @@ class ViewModel:
             return {"type": "error", "text": "a command is a JSON object"}
         kind = msg.get("type")
         if kind == "capture" and msg.get("action") == "start":
-            return self._capture_start(client, msg, now)
+            answer = self.begin_capture(client, msg, now)
+            return answer if answer is not None else self.finish_capture(client, now)
         with self.lock:
             self.teleop.heard(client, now)  # any message: the page is there
             try:
@@ -812,6 +818,8 @@ class ViewModel:
                     self.teleop.release(client)
                     if self.capture_client == client:
                         self.capture.hold_stop()  # the capture goes on, the robot stops
+                    if self.capture.state == STARTING and self._starting_client == client:
+                        self.capture.stop()  # its page closed while it started: not started at all
                     return None
                 if kind == "capture":
                     return self._capture(client, msg, now)
@@ -837,10 +845,11 @@ class ViewModel:
         why = self.teleop.key(client, slot, key, now)
         return None if why is None else {"type": "error", "text": why}
 
-    def _capture_start(self, client: int, msg: dict, now: float) -> dict | None:
-        """Start a capture without holding the lock while its runner is built (about a second:
-        every page and the node's thread would wait): checked and reserved under the lock, built
-        outside it, installed under it. The slot stays with the tele-op until then."""
+    def begin_capture(self, client: int, msg: dict, now: float) -> dict | None:
+        """The first half of a capture's start, quick: checked and reserved under the lock (state
+        ``starting``); None, else the page's error answer. :meth:`finish_capture` builds it without
+        the lock (about a second: every page and the node's thread would wait). A Stop meanwhile,
+        or the page closing, cancels it. The slot stays with the tele-op until it runs."""
         with self.lock:
             self.teleop.heard(client, now)
             try:
@@ -853,8 +862,17 @@ class ViewModel:
             why = self.capture.reserve(slot)
             if why is not None:
                 return {"type": "error", "text": why}
+            self._starting_client = client
+            return None
+
+    def finish_capture(self, client: int, now: float) -> dict:
+        """The second half (see :meth:`begin_capture`): the runner built outside the lock, then
+        installed under it with the command the slot is driven with at that moment."""
         built = self.capture.build()
         with self.lock:
+            self._starting_client = None
+            slot = self.capture.slot
+            assert slot is not None
             d = self.teleop.drives.get(slot)  # the command the slot is driven with now
             held = (d.linear, d.angular) if d is not None and not d.released else (0.0, 0.0)
             why = self.capture.install(built, now, held)

@@ -21,6 +21,7 @@ from __future__ import annotations
 import asyncio
 import itertools
 import json
+import logging
 import struct
 import threading
 import time
@@ -29,6 +30,8 @@ from pathlib import Path
 from aiohttp import WSCloseCode, WSMsgType, web
 
 from ppod_ros.tools.view.model import ViewModel
+
+log = logging.getLogger(__name__)
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 FRAME_HEADER = struct.Struct("<BHIiI")  # kind, slot, seq, episode uid, t
@@ -168,8 +171,14 @@ class WebServer:
 
         def answer_later(task: asyncio.Task) -> None:
             starting.discard(task)
-            if not task.cancelled() and task.exception() is None and task.result() is not None and not answers.full():
-                answers.put_nowait(task.result())
+            if task.cancelled():
+                return
+            exc = task.exception()
+            answer = {"type": "error", "text": f"capture start failed: {exc!r}"} if exc is not None else task.result()
+            if exc is not None:
+                log.error("capture start failed", exc_info=exc)
+            if not answers.full():
+                answers.put_nowait(answer)
 
         try:
             async for m in ws:
@@ -179,15 +188,18 @@ class WebServer:
                     except (ValueError, RecursionError):  # RecursionError: '[' nested 16,000 deep
                         cmd = None
                     if isinstance(cmd, dict) and cmd.get("type") == "capture" and cmd.get("action") == "start":
-                        # builds the capture's rclpy context (about a second): in a thread, not on the
-                        # loop that serves every page, and without waiting for it here, so that this
+                        # reserved here, in order with this page's other commands (a Stop after it
+                        # cancels it); built in a thread (its rclpy context: about a second), not on
+                        # the loop that serves every page, and not waited for here, so that this
                         # page's keys and heartbeats keep being read (a silent page stops its robot)
-                        task = asyncio.ensure_future(
-                            asyncio.to_thread(self.model.command, client, cmd, time.monotonic())
-                        )
-                        starting.add(task)
-                        task.add_done_callback(answer_later)
-                        continue
+                        answer = self.model.begin_capture(client, cmd, time.monotonic())
+                        if answer is None:
+                            task = asyncio.ensure_future(
+                                asyncio.to_thread(self.model.finish_capture, client, time.monotonic())
+                            )
+                            starting.add(task)
+                            task.add_done_callback(answer_later)
+                            continue
                     else:
                         answer = self.model.command(client, cmd, time.monotonic())
                 elif m.type == WSMsgType.BINARY:
