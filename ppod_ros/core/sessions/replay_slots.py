@@ -493,7 +493,7 @@ class ReplaySession:
                 # the learner owes the answer (a long PPO update, a busy machine) the source has
                 # nothing to say but re-sends, and those may queue behind the update. No progress at
                 # all for slot_timeout still ends the episode (a restarted learner never answers).
-                learner_owes = s.last_step is not None and s.last_action != s.last_step
+                learner_owes = self._learner_owes(s)
                 silent, stuck = now - s.last_heard, now - s.last_progress
                 stuck_counts = not (learner_owes and self._learner_in_update(now))  # see learner_updating
                 if (silent > self.heartbeat_timeout and not learner_owes) or (
